@@ -1,0 +1,3 @@
+from selfref.cli import main
+
+main()

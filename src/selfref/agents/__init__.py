@@ -1,0 +1,53 @@
+"""Agent registry: `ddpg` (no URL method) and the URL methods, by their config names."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from selfref.agents.base import URLMethod
+from selfref.agents.ddpg import DDPG
+from selfref.agents.rnd import RND
+from selfref.errors import ConfigError
+
+METHODS: dict[str, type[URLMethod]] = {cls.name: cls for cls in (RND,)}
+AGENTS: tuple[str, ...] = ("ddpg", *METHODS)
+
+
+def check_agent(name: str, pretrain: bool = False) -> None:
+    valid = tuple(METHODS) if pretrain else AGENTS
+    if name not in valid:
+        hint = " (ddpg has no intrinsic reward; it only finetunes)" if name == "ddpg" else ""
+        raise ConfigError(f"unknown agent {name!r}{hint}; valid choices: {', '.join(valid)}")
+
+
+def make_agent(
+    name: str,
+    obs_dim: int,
+    action_dim: int,
+    device: torch.device,
+    ddpg: dict[str, Any],
+    method_kwargs: dict[str, Any],
+    num_expl_steps: int,
+) -> DDPG:
+    """DDPG with the named method plugged in. `method_kwargs` are the agent yaml's own keys."""
+    check_agent(name)
+    method = None
+    if name != "ddpg":
+        method = METHODS[name](obs_dim, action_dim, hidden_dim=ddpg["hidden_dim"], **method_kwargs)
+    return DDPG(
+        obs_dim,
+        action_dim,
+        device,
+        method=method,
+        hidden_dim=ddpg["hidden_dim"],
+        lr=ddpg["lr"],
+        critic_target_tau=ddpg["critic_target_tau"],
+        stddev_schedule=ddpg["stddev_schedule"],
+        stddev_clip=ddpg["stddev_clip"],
+        num_expl_steps=num_expl_steps,
+    )
+
+
+__all__ = ["AGENTS", "DDPG", "METHODS", "RND", "URLMethod", "check_agent", "make_agent"]

@@ -1,0 +1,97 @@
+"""The interface a URL method implements to plug into the DDPG backbone.
+
+A method says only what is new about it: its networks, its intrinsic reward, its own update, and
+(for competence-based methods) its skill logic. The backbone calls, in pretraining,
+`update_and_reward(batch, step)` once per DDPG update, and the skill hooks from the training loop.
+Methods without skills inherit no-op hooks.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from selfref.envs import TimeStep
+from selfref.replay import Batch
+
+Meta = dict[str, np.ndarray]
+
+
+class URLMethod(nn.Module):
+    """Base class of the ten URL methods. Subclasses set `name` and implement `compute_reward`
+    and `update`; they may override `update_and_reward` to share one forward pass between them."""
+
+    name: ClassVar[str] = ""
+    #: Dimension of the skill vector fed to actor and critic (0: no skills).
+    skill_dim: int = 0
+
+    def compute_reward(self, batch: Batch) -> Tensor:
+        """Intrinsic reward of the batch's transitions, shape (B, 1), without gradient."""
+        raise NotImplementedError
+
+    def update(self, batch: Batch, step: int) -> dict[str, float]:
+        """One step of the method's own networks; returns metrics namespaced `intr/...`."""
+        raise NotImplementedError
+
+    def update_and_reward(self, batch: Batch, step: int) -> tuple[Tensor, dict[str, float]]:
+        metrics = self.update(batch, step)
+        with torch.no_grad():
+            reward = self.compute_reward(batch)
+        return reward, metrics
+
+    # ------------------------------------------------------------------------------ skill hooks
+    def init_meta(self) -> Meta:
+        """The skill (or empty dict) an episode starts with."""
+        return {}
+
+    def update_meta(self, meta: Meta, global_step: int, time_step: "TimeStep") -> Meta:
+        """Called before each action: resample the skill on the method's schedule."""
+        return meta
+
+    # -------------------------------------------------------------------------------- snapshots
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        """The method's optimisers by name, so that checkpoints can restore them."""
+        return {}
+
+    def full_state_dict(self) -> dict[str, Any]:
+        return {
+            "modules": self.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
+        }
+
+    def load_full_state_dict(self, state: dict[str, Any]) -> None:
+        self.load_state_dict(state["modules"])
+        for key, opt in self.optimizers().items():
+            if key in state["optimizers"]:
+                opt.load_state_dict(state["optimizers"][key])
+
+
+class RunningMeanStd(nn.Module):
+    """Running mean/variance over batches (Chan et al.'s parallel update), kept as buffers so it
+    travels with the method's state dict."""
+
+    def __init__(self, shape: tuple[int, ...] = (1,), epsilon: float = 1e-4) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(shape))
+        self.register_buffer("var", torch.ones(shape))
+        self.register_buffer("count", torch.tensor(epsilon))
+
+    @torch.no_grad()
+    def update(self, x: Tensor) -> None:
+        batch_mean = x.mean(dim=0)
+        batch_var = x.var(dim=0, unbiased=False)
+        n = x.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.mean += delta * n / total
+        self.var.copy_(
+            (self.var * self.count + batch_var * n + delta.square() * self.count * n / total)
+            / total
+        )
+        self.count.copy_(total)

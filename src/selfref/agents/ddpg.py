@@ -1,0 +1,264 @@
+"""The DDPG backbone every URL method shares (states mode, as in URLB/DrQ-v2).
+
+`DDPG.update` is the only place a critic or an actor is stepped. URL methods plug in through
+`selfref.agents.base.URLMethod` (their reward and their own update); extra conditioning (a skill
+vector now, the Self-Reference vector later) enters the networks as optional inputs, so neither
+the networks nor the update change when a method or an add-on is composed with them.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from selfref.agents.base import URLMethod
+from selfref.errors import ConfigError
+from selfref.replay import Batch
+from selfref.utils import make_adam, schedule, soft_update, weight_init
+
+
+def _cat(*parts: Tensor | None) -> Tensor:
+    present = [p for p in parts if p is not None]
+    return present[0] if len(present) == 1 else torch.cat(present, dim=-1)
+
+
+def noisy_action(mu: Tensor, std: float, clip: float | None) -> Tensor:
+    """DrQ-v2's clipped Gaussian: mu + clip(N(0, std²)), kept in [-1, 1] with a straight-through
+    gradient so the clamp does not zero the actor's gradient at the bounds."""
+    noise = torch.randn_like(mu) * std
+    if clip is not None:
+        noise = noise.clamp(-clip, clip)
+    action = mu + noise
+    return action - action.detach() + action.detach().clamp(-1.0, 1.0)
+
+
+class Actor(nn.Module):
+    """trunk (Linear-LayerNorm-Tanh) on [obs, skill] → policy MLP on [feature, ref] → tanh mean."""
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, hidden_dim: int, skill_dim: int = 0, ref_dim: int = 0
+    ) -> None:
+        super().__init__()
+        self.trunk = nn.Sequential(
+            nn.Linear(obs_dim + skill_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh()
+        )
+        self.policy = nn.Sequential(
+            nn.Linear(hidden_dim + ref_dim, hidden_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden_dim, hidden_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden_dim, action_dim),
+        )
+        self.apply(weight_init)
+
+    def forward(self, obs: Tensor, skill: Tensor | None = None, ref: Tensor | None = None) -> Tensor:
+        feature = self.trunk(_cat(obs, skill))
+        return torch.tanh(self.policy(_cat(feature, ref)))
+
+
+class TwinHeads(nn.Module):
+    """Two Q heads evaluated as one batched matmul chain (an ensemble of 2): half the kernel
+    launches of two separate MLPs, which matters at batch 512 on a CPU."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, num: int = 2) -> None:
+        super().__init__()
+        dims = [in_dim, hidden_dim, hidden_dim, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:], strict=True):
+            w = torch.empty(num, a, b)
+            for i in range(num):
+                nn.init.orthogonal_(w[i].T)  # same init as nn.Linear(a, b) with weight_init
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(num, 1, b)))
+
+    def forward(self, h: Tensor) -> Tensor:
+        """h: (B, in_dim) → (num, B, 1)."""
+        x = h.unsqueeze(0).expand(self.weights[0].shape[0], -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = F.relu(x)
+        return x
+
+
+class Critic(nn.Module):
+    """trunk (Linear-LayerNorm-Tanh) on [obs, skill, action] → twin Q heads on [feature, ref]."""
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, hidden_dim: int, skill_dim: int = 0, ref_dim: int = 0
+    ) -> None:
+        super().__init__()
+        self.trunk = nn.Sequential(
+            nn.Linear(obs_dim + skill_dim + action_dim, hidden_dim),
+            nn.LayerNorm(hidden_dim),
+            nn.Tanh(),
+        )
+        self.trunk.apply(weight_init)
+        self.heads = TwinHeads(hidden_dim + ref_dim, hidden_dim)
+
+    def forward(
+        self, obs: Tensor, action: Tensor, skill: Tensor | None = None, ref: Tensor | None = None
+    ) -> Tensor:
+        """Returns both Q estimates stacked: (2, B, 1)."""
+        feature = self.trunk(_cat(obs, skill, action))
+        return self.heads(_cat(feature, ref))
+
+
+class DDPG:
+    """DDPG with twin Q, n-step targets (computed by the replay buffer) and a target critic.
+
+    With `method=None` it is plain DDPG on the task reward (the expert baseline). With a method,
+    pretraining replaces the batch reward by the method's intrinsic reward and steps the method's
+    own networks; finetuning trains on the task reward.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        device: torch.device,
+        method: URLMethod | None = None,
+        hidden_dim: int = 256,
+        lr: float = 1e-4,
+        critic_target_tau: float = 0.01,
+        stddev_schedule: float | str = 0.2,
+        stddev_clip: float = 0.3,
+        num_expl_steps: int = 0,
+    ) -> None:
+        self.obs_dim, self.action_dim, self.hidden_dim = obs_dim, action_dim, hidden_dim
+        self.device = device
+        self.method = method.to(device) if method is not None else None
+        self.skill_dim = method.skill_dim if method is not None else 0
+        self.critic_target_tau = critic_target_tau
+        self.stddev_schedule = stddev_schedule
+        self.stddev_clip = stddev_clip
+        self.num_expl_steps = num_expl_steps
+        self.lr = lr
+
+        self.actor = Actor(obs_dim, action_dim, hidden_dim, self.skill_dim).to(device)
+        self.critic = Critic(obs_dim, action_dim, hidden_dim, self.skill_dim).to(device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_opt = make_adam(self.actor.parameters(), lr)
+        self.critic_opt = make_adam(self.critic.parameters(), lr)
+
+    @property
+    def name(self) -> str:
+        return self.method.name if self.method is not None else "ddpg"
+
+    # ----------------------------------------------------------------------------------- acting
+    def act(
+        self, obs: np.ndarray, meta: dict[str, np.ndarray], step: int, eval_mode: bool
+    ) -> np.ndarray:
+        """Uniform random during the first `num_expl_steps`, then mean (+ noise unless eval)."""
+        if not eval_mode and step < self.num_expl_steps:
+            return np.random.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
+        with torch.inference_mode():
+            obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
+            skill = self._skill_tensor(meta)
+            mu = self.actor(obs_t, skill)
+            action = mu if eval_mode else noisy_action(mu, self.stddev(step), None)
+        return action[0].cpu().numpy()
+
+    def stddev(self, step: int) -> float:
+        return schedule(self.stddev_schedule, step)
+
+    def _skill_tensor(self, meta: dict[str, np.ndarray]) -> Tensor | None:
+        if self.skill_dim == 0:
+            return None
+        return torch.as_tensor(meta["skill"], device=self.device).unsqueeze(0)
+
+    # --------------------------------------------------------------------------------- learning
+    def update(self, batch: Batch, step: int, reward_free: bool) -> dict[str, float]:
+        """One backbone step. `reward_free` (pretraining) swaps in the intrinsic reward."""
+        metrics: dict[str, float] = {}
+        reward = batch.reward
+        if reward_free:
+            if self.method is None:
+                raise ConfigError("agent=ddpg has no intrinsic reward and cannot pretrain")
+            reward, method_metrics = self.method.update_and_reward(batch, step)
+            metrics.update(method_metrics)
+            metrics["train/intr_reward"] = reward.mean().item()
+        else:
+            metrics["train/extr_reward"] = reward.mean().item()
+        skill = batch.extras.get("skill")
+        metrics.update(self.update_critic(batch, reward, skill, step))
+        metrics.update(self.update_actor(batch.obs, skill, step))
+        soft_update(self.critic_target, self.critic, self.critic_target_tau)
+        return metrics
+
+    def update_critic(
+        self, batch: Batch, reward: Tensor, skill: Tensor | None, step: int
+    ) -> dict[str, float]:
+        std = self.stddev(step)
+        with torch.no_grad():
+            next_action = noisy_action(self.actor(batch.next_obs, skill), std, self.stddev_clip)
+            target_q = self.critic_target(batch.next_obs, next_action, skill).min(dim=0).values
+            target = reward + batch.discount * target_q
+        q = self.critic(batch.obs, batch.action, skill)
+        loss = F.mse_loss(q, target.unsqueeze(0).expand_as(q)) * q.shape[0]  # sum of the two
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        return {
+            "train/critic_loss": loss.item(),
+            "train/critic_q1": q[0].mean().item(),
+            "train/critic_target_q": target_q.mean().item(),
+        }
+
+    def update_actor(self, obs: Tensor, skill: Tensor | None, step: int) -> dict[str, float]:
+        action = noisy_action(self.actor(obs, skill), self.stddev(step), self.stddev_clip)
+        q = self.critic(obs, action, skill).min(dim=0).values
+        loss = -q.mean()
+        # Gradients for the actor only: autograd skips the critic's weight gradients entirely.
+        params = list(self.actor.parameters())
+        grads = torch.autograd.grad(loss, params)
+        for p, g in zip(params, grads, strict=True):
+            p.grad = g
+        self.actor_opt.step()
+        return {"train/actor_loss": loss.item()}
+
+    # -------------------------------------------------------------------------------- snapshots
+    def state_dict(self) -> dict[str, Any]:
+        state: dict[str, Any] = {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+        }
+        if self.method is not None:
+            state["method"] = self.method.full_state_dict()
+        return state
+
+    def snapshot_state_dict(self) -> dict[str, Any]:
+        """Networks only (what finetuning needs), without optimiser moments."""
+        state: dict[str, Any] = {"actor": self.actor.state_dict(), "critic": self.critic.state_dict()}
+        if self.method is not None:
+            state["method"] = self.method.full_state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        if self.method is not None and "method" in state:
+            self.method.load_full_state_dict(state["method"])
+
+    def init_from_pretrained(self, state: dict[str, Any]) -> None:
+        """The URLB protocol: copy the actor (and its encoder: identity for states) and the
+        critic's trunk; the Q heads, the target critic's heads and the optimisers start fresh."""
+        self.actor.load_state_dict(state["actor"])
+        trunk = {k[len("trunk.") :]: v for k, v in state["critic"].items() if k.startswith("trunk.")}
+        self.critic.trunk.load_state_dict(trunk)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        if self.method is not None and "method" in state:
+            self.method.load_full_state_dict(state["method"])

@@ -1,0 +1,137 @@
+"""`selfref <command> [hydra overrides]`: pretrain, finetune, demo.
+
+pretrain and finetune are Hydra applications (configs in `selfref/configs`), so every Hydra option
+works as usual: `key=value` overrides, `-m` sweeps, `--cfg job`, `--help`, `hydra.run.dir=...`.
+Bad values of the common keys are caught before Hydra starts, with a one-line error.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+os.environ.setdefault("HYDRA_FULL_ERROR", "0")
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+from selfref.errors import ConfigError  # noqa: E402
+
+CONFIG_PATH = str(Path(__file__).parent / "configs")
+
+OmegaConf.register_new_resolver(
+    "pt_frames", lambda agent, ts: 0 if agent == "ddpg" else ts, replace=True
+)
+
+USAGE = """usage: selfref <command> [key=value ...]
+
+commands:
+  pretrain   reward-free pretraining      selfref pretrain agent=rnd domain=walker seed=0
+  finetune   finetune on a task           selfref finetune agent=rnd task=walker_run snapshot_ts=100000
+  demo       tiny pretrain -> finetune on point_mass_maze (a few minutes on a laptop CPU)
+
+Hydra options work as usual: --help, --cfg job, -m (multirun), hydra.run.dir=...
+"""
+
+
+def _fail(message: str) -> None:
+    print(f"selfref: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def _run(cfg: DictConfig) -> None:
+    import logging
+
+    from selfref.train.workspace import Workspace
+
+    logging.getLogger("absl").setLevel(logging.WARNING)  # dm_control's import-time chatter
+
+    try:
+        Workspace(cfg, HydraConfig.get().runtime.output_dir).run()
+    except ConfigError as exc:
+        _fail(str(exc))
+
+
+@hydra.main(config_path=CONFIG_PATH, config_name="pretrain", version_base="1.3")
+def pretrain_app(cfg: DictConfig) -> None:
+    _run(cfg)
+
+
+@hydra.main(config_path=CONFIG_PATH, config_name="finetune", version_base="1.3")
+def finetune_app(cfg: DictConfig) -> None:
+    _run(cfg)
+
+
+def _values(override: str) -> tuple[str, list[str]] | None:
+    """`key=v` or a sweep `key=a,b` → (key, values); None for anything else."""
+    if "=" not in override or override.startswith(("~", "hydra.", "-")):
+        return None
+    key, _, value = override.partition("=")
+    key = key.lstrip("+")
+    if any(ch in value for ch in "()[]{}$*"):
+        return None  # Hydra sweep functions / interpolations: let Hydra handle them
+    return key, [v.strip() for v in value.split(",") if v.strip()]
+
+
+def validate_overrides(command: str, overrides: Sequence[str]) -> None:
+    """Check agent/domain/task values up front, so a typo costs one line, not a traceback."""
+    from selfref import envs
+    from selfref.agents import check_agent
+
+    for item in overrides:
+        parsed = _values(item)
+        if parsed is None:
+            continue
+        key, values = parsed
+        for value in values:
+            if key == "agent":
+                check_agent(value, pretrain=command == "pretrain")
+            elif key == "domain" and command == "pretrain" and value not in envs.DOMAINS:
+                raise ConfigError(
+                    f"unknown domain {value!r}; valid choices: {', '.join(envs.DOMAINS)}"
+                )
+            elif key == "task" and command == "finetune":
+                envs.domain_of(value)
+            elif key == "domain" and command == "finetune":
+                raise ConfigError("finetune takes task=<task>, not domain=; the task names its domain")
+            elif key == "task" and command == "pretrain":
+                raise ConfigError(
+                    "pretrain takes domain=<domain>, not task= (it is reward-free on the primal task)"
+                )
+
+
+def demo_main(argv: Sequence[str]) -> None:
+    from selfref.demo import run_demo
+
+    run_demo(list(argv))
+
+
+COMMANDS: dict[str, Callable[[], None]] = {"pretrain": pretrain_app, "finetune": finetune_app}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(USAGE, end="")
+        return
+    command, rest = args[0], args[1:]
+    try:
+        if command == "demo":
+            demo_main(rest)
+            return
+        if command not in COMMANDS:
+            raise ConfigError(
+                f"unknown command {command!r}; valid choices: {', '.join([*COMMANDS, 'demo'])}"
+            )
+        validate_overrides(command, rest)
+    except ConfigError as exc:
+        _fail(str(exc))
+    sys.argv = [f"selfref {command}", *rest]
+    COMMANDS[command]()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,6 @@
+# RND (Burda et al., 2018). Only RND's own hyperparameters; the DDPG ones are in common.yaml.
+name: rnd
+rep_dim: 512
+lr: 1.0e-4
+scale: 1.0
+clip_val: 5.0

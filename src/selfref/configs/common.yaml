@@ -1,0 +1,21 @@
+# Settings shared by pretrain and finetune (the DDPG ones live here, once).
+seed: 0
+device: auto            # auto = cuda when available, else cpu
+action_repeat: 1
+num_seed_frames: 4000   # uniform random actions before the first update
+root_dir: runs          # every run directory lives under it
+tensorboard: true
+checkpoint_every_frames: 100000   # resumable checkpoint (at an episode boundary); 0 = never
+keep_checkpoint: false            # delete it once the run has finished
+replay:
+  capacity: 1000000
+  nstep: 3
+  discount: 0.99
+ddpg:
+  hidden_dim: 256
+  batch_size: 512
+  lr: 1.0e-4
+  critic_target_tau: 0.01
+  update_every_steps: 2
+  stddev_schedule: 0.2    # a number or 'linear(init,final,duration)'
+  stddev_clip: 0.3

@@ -1,0 +1,28 @@
+# selfref finetune agent=<method> task=<task> snapshot_ts=<frames> seed=<n>
+# Finetune on the task reward from a pretraining snapshot (agent=ddpg: from scratch).
+defaults:
+  - common
+  - agent: ddpg
+  - _self_
+
+phase: finetune
+task: walker_stand
+snapshot_ts: 100000          # pretraining frames of the snapshot to start from
+snapshot: null               # or an explicit snapshot file
+snapshot_seed: ${seed}       # which pretraining seed's snapshot to use
+pretrain_dir: ${root_dir}/pretrain
+num_train_frames: 100010
+eval_every_frames: 10000
+num_eval_episodes: 10
+snapshots: []
+run_dir: ${root_dir}/finetune/${task}/${agent.name}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
+
+hydra:
+  run:
+    dir: ${run_dir}
+  sweep:
+    dir: ${root_dir}
+    subdir: finetune/${task}/${agent.name}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
+  job:
+    chdir: false
+  output_subdir: .hydra

@@ -1,0 +1,385 @@
+"""The one training loop behind `selfref pretrain` and `selfref finetune`.
+
+Pretraining is reward-free on the domain's primal task (the method's intrinsic reward replaces the
+task reward, snapshots at the listed frames); finetuning starts from such a snapshot (or from
+scratch for `agent=ddpg`), trains on the task reward and evaluates periodically. Everything a run
+writes lives in its run directory; a run started again with the same command and directory
+resumes from its latest checkpoint, and a finished run is left as it is.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from selfref import envs
+from selfref.agents import DDPG, check_agent, make_agent
+from selfref.errors import ConfigError
+from selfref.replay import ReplayBuffer
+from selfref.train.logger import Logger
+from selfref.utils import atomic_torch_save, atomic_write_text, pick_device, set_seed
+
+SNAPSHOT_FORMAT = "selfref-snapshot/1"
+CHECKPOINT_FORMAT = "selfref-checkpoint/1"
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+# ------------------------------------------------------------------------------------ snapshots
+def snapshot_path(pretrain_dir: str | Path, domain: str, agent: str, seed: int, frames: int) -> Path:
+    """Where pretraining stores, and finetuning looks for, a snapshot:
+    `<pretrain_dir>/<domain>/<agent>/seed<seed>/snapshots/snapshot_<frames>.pt`."""
+    return Path(pretrain_dir) / domain / agent / f"seed{seed}" / "snapshots" / f"snapshot_{frames}.pt"
+
+
+def load_snapshot(path: Path, agent: str, domain: str, hidden_dim: int) -> dict[str, Any]:
+    """Load and check that a snapshot fits the finetuning run (agent, domain, network size)."""
+    if not path.is_file():
+        available = sorted(
+            int(p.stem.split("_")[-1]) for p in path.parent.glob("snapshot_*.pt")
+        ) if path.parent.is_dir() else []
+        where = (
+            f"available frames there: {', '.join(map(str, available))}"
+            if available
+            else f"run `selfref pretrain agent={agent} domain={domain}` first, or pass snapshot=<path>"
+        )
+        raise ConfigError(f"snapshot not found: {path}; {where}")
+    try:
+        snap = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # corrupt or foreign file
+        raise ConfigError(f"cannot read snapshot {path}: {exc}".splitlines()[0]) from None
+    if not isinstance(snap, dict) or snap.get("format") != SNAPSHOT_FORMAT:
+        raise ConfigError(f"{path} is not a selfref snapshot (expected format {SNAPSHOT_FORMAT})")
+    for key, want in (("agent", agent), ("domain", domain), ("hidden_dim", hidden_dim)):
+        if snap[key] != want:
+            raise ConfigError(
+                f"snapshot {path} was pretrained with {key}={snap[key]}, not {key}={want}; "
+                f"finetune with {key}={snap[key]} or choose another snapshot"
+            )
+    return snap
+
+
+# ------------------------------------------------------------------------------------- the loop
+@dataclass
+class Counters:
+    global_step: int = 0
+    global_episode: int = 0
+
+    def frame(self, action_repeat: int) -> int:
+        return self.global_step * action_repeat
+
+
+class Workspace:
+    def __init__(self, cfg: DictConfig, run_dir: str | Path) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.phase: str = cfg.phase
+        if self.phase not in ("pretrain", "finetune"):
+            raise ConfigError(f"unknown phase {self.phase!r}; valid choices: pretrain, finetune")
+        self.pretrain = self.phase == "pretrain"
+        self.agent_name: str = cfg.agent.name
+        check_agent(self.agent_name, pretrain=self.pretrain)
+        if self.pretrain:
+            if cfg.domain not in envs.DOMAINS:
+                raise ConfigError(
+                    f"unknown domain {cfg.domain!r}; valid choices: {', '.join(envs.DOMAINS)}"
+                )
+            self.domain: str = cfg.domain
+            self.task: str = envs.PRIMAL_TASK[self.domain]
+        else:
+            self.task = cfg.task
+            self.domain = envs.domain_of(self.task)
+        self.action_repeat: int = cfg.action_repeat
+        self.snapshot: dict[str, Any] | None = None
+        self.snapshot_file: Path | None = None
+        self.pretrain_frames = 0
+        if not self.pretrain and self.agent_name != "ddpg":
+            self.snapshot_file = Path(
+                cfg.snapshot
+                if cfg.get("snapshot")
+                else snapshot_path(
+                    cfg.pretrain_dir, self.domain, self.agent_name, cfg.snapshot_seed, cfg.snapshot_ts
+                )
+            )
+            self.snapshot = load_snapshot(
+                self.snapshot_file, self.agent_name, self.domain, cfg.ddpg.hidden_dim
+            )
+            self.pretrain_frames = int(self.snapshot["frames"])
+        self.tag = f"[{self.phase} {self.task if not self.pretrain else self.domain} " \
+            f"{self.agent_name} s{cfg.seed}]"
+
+    # ------------------------------------------------------------------------------- set-up
+    def _build(self) -> None:
+        cfg = self.cfg
+        set_seed(cfg.seed)
+        self.device = pick_device(cfg.device)
+        self.env = envs.make(self.task, cfg.seed, self.action_repeat)
+        self.eval_env = envs.make(self.task, cfg.seed + 10_000, self.action_repeat)
+        method_kwargs = {k: v for k, v in OmegaConf.to_container(cfg.agent).items() if k != "name"}
+        self.agent: DDPG = make_agent(
+            self.agent_name,
+            self.env.obs_dim,
+            self.env.action_dim,
+            self.device,
+            dict(cfg.ddpg),
+            method_kwargs,
+            num_expl_steps=cfg.num_seed_frames // self.action_repeat,
+        )
+        if self.snapshot is not None:
+            self.agent.init_from_pretrained(self.snapshot["state"])
+        extra_specs = {}
+        if self.agent.skill_dim:
+            extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
+        self.replay = ReplayBuffer(
+            self.env.obs_dim,
+            self.env.action_dim,
+            capacity=cfg.replay.capacity,
+            nstep=cfg.replay.nstep,
+            discount=cfg.replay.discount,
+            extra_specs=extra_specs,
+            seed=cfg.seed,
+            device=self.device,
+        )
+        self.counters = Counters()
+        self.saved_snapshots: list[int] = []
+        self.next_eval_frame = 0
+        self.last_eval: dict[str, Any] | None = None
+
+    @property
+    def global_frame(self) -> int:
+        return self.counters.frame(self.action_repeat)
+
+    @property
+    def done_file(self) -> Path:
+        return self.run_dir / ("summary.json" if self.pretrain else "result.json")
+
+    # ---------------------------------------------------------------------------- checkpoints
+    def snapshot_dir(self) -> Path:
+        return self.run_dir / "snapshots"
+
+    def save_snapshot(self, frames: int) -> Path:
+        path = self.snapshot_dir() / f"snapshot_{frames}.pt"
+        atomic_torch_save(
+            {
+                "format": SNAPSHOT_FORMAT,
+                "agent": self.agent_name,
+                "domain": self.domain,
+                "seed": int(self.cfg.seed),
+                "frames": frames,
+                "obs_dim": self.env.obs_dim,
+                "action_dim": self.env.action_dim,
+                "hidden_dim": self.agent.hidden_dim,
+                "sr": False,
+                "state": self.agent.snapshot_state_dict(),
+            },
+            path,
+        )
+        self.saved_snapshots.append(frames)
+        return path
+
+    def save_checkpoint(self) -> None:
+        """Everything needed to continue as if never stopped; written at episode boundaries, so
+        no mid-episode simulator state is needed (the env RNG reproduces the next reset)."""
+        atomic_torch_save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "config": OmegaConf.to_container(self.cfg, resolve=True),
+                "agent": self.agent.state_dict(),
+                "replay": self.replay.state_dict(),
+                "counters": vars(self.counters).copy(),
+                "saved_snapshots": list(self.saved_snapshots),
+                "next_eval_frame": self.next_eval_frame,
+                "last_eval": self.last_eval,
+                "rng": {
+                    "torch": torch.get_rng_state(),
+                    "numpy": np.random.get_state(legacy=False),
+                    "python": random.getstate(),
+                    "env": self.env.get_rng_state(),
+                    "eval_env": self.eval_env.get_rng_state(),
+                },
+            },
+            self.run_dir / CHECKPOINT_NAME,
+        )
+
+    def load_checkpoint(self, path: Path) -> None:
+        ckpt = torch.load(path, map_location=self.device, weights_only=False)
+        if ckpt.get("format") != CHECKPOINT_FORMAT:
+            raise ConfigError(f"{path} is not a selfref checkpoint")
+        old = ckpt["config"]
+        new = OmegaConf.to_container(self.cfg, resolve=True)
+        changed = [k for k in ("phase", "agent", "domain", "task", "seed", "ddpg") if old.get(k) != new.get(k)]
+        if changed:
+            raise ConfigError(
+                f"run directory {self.run_dir} holds a checkpoint of a different run "
+                f"(differs in: {', '.join(changed)}); use another hydra.run.dir"
+            )
+        self.agent.load_state_dict(ckpt["agent"])
+        self.replay.load_state_dict(ckpt["replay"])
+        self.counters = Counters(**ckpt["counters"])
+        self.saved_snapshots = list(ckpt["saved_snapshots"])
+        self.next_eval_frame = ckpt["next_eval_frame"]
+        self.last_eval = ckpt["last_eval"]
+        rng = ckpt["rng"]
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        self.env.set_rng_state(rng["env"])
+        self.eval_env.set_rng_state(rng["eval_env"])
+
+    # --------------------------------------------------------------------------------- phases
+    def evaluate(self) -> dict[str, Any]:
+        returns, lengths = [], []
+        meta = self.agent.method.init_meta() if self.agent.method is not None else {}
+        for _ in range(self.cfg.num_eval_episodes):
+            time_step = self.eval_env.reset()
+            total, length = 0.0, 0
+            while not time_step.last():
+                action = self.agent.act(time_step.observation, meta, self.counters.global_step, True)
+                time_step = self.eval_env.step(action)
+                total += time_step.reward
+                length += 1
+            returns.append(total)
+            lengths.append(length * self.action_repeat)
+        result = {
+            "episode_reward": float(np.mean(returns)),
+            "episode_length": float(np.mean(lengths)),
+            "episode": self.counters.global_episode,
+            "step": self.counters.global_step,
+            "returns": returns,
+            "frame": self.global_frame,
+        }
+        row = self.logger.log(
+            "eval",
+            self.global_frame,
+            {k: v for k, v in result.items() if k not in ("returns", "frame")},
+        )
+        self.logger.console("eval", self.global_frame, row)
+        self.last_eval = result
+        return result
+
+    def run(self) -> dict[str, Any] | None:
+        """Train to `num_train_frames`. Returns the result (finetune) or summary (pretrain)."""
+        if self.done_file.exists():
+            print(f"{self.tag} already complete: {self.done_file} (delete it to rerun)", flush=True)
+            return json.loads(self.done_file.read_text())
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._build()
+        ckpt = self.run_dir / CHECKPOINT_NAME
+        if ckpt.exists():
+            self.load_checkpoint(ckpt)
+            print(f"{self.tag} resuming from {ckpt} at frame {self.global_frame:,}", flush=True)
+        atomic_write_text(self.run_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
+        self.logger = Logger(
+            self.run_dir, self.cfg.num_train_frames, self.tag, resume_frame=self.global_frame,
+            tb=self.cfg.tensorboard,
+        )
+        try:
+            self._train()
+            result = self._finish()
+        finally:
+            self.logger.close()
+        if not self.cfg.keep_checkpoint:
+            ckpt.unlink(missing_ok=True)  # the replay makes it large; the result marks completion
+        return result
+
+    def _train(self) -> None:
+        cfg, agent, replay, c = self.cfg, self.agent, self.replay, self.counters
+        method = agent.method
+        seed_steps = cfg.num_seed_frames // self.action_repeat
+        update_every = cfg.ddpg.update_every_steps
+        batch_size = cfg.ddpg.batch_size
+        checkpoint_every = cfg.checkpoint_every_frames
+        last_checkpoint = self.global_frame
+        pending_snapshots = sorted(s for s in cfg.snapshots if s not in self.saved_snapshots)
+        evaluating = not self.pretrain and cfg.eval_every_frames > 0
+        start_time = time.perf_counter()
+
+        time_step = self.env.reset()
+        meta = method.init_meta() if method is not None else {}
+        episode_reward, episode_step = 0.0, 0
+        while self.global_frame < cfg.num_train_frames:
+            if evaluating and self.global_frame >= self.next_eval_frame and episode_step == 0:
+                self.evaluate()
+                self.next_eval_frame = self.global_frame + cfg.eval_every_frames
+            if method is not None:
+                meta = method.update_meta(meta, c.global_step, time_step)
+            action = agent.act(time_step.observation, meta, c.global_step, eval_mode=False)
+            next_step = self.env.step(action)
+            replay.add(time_step.observation, action, next_step.reward, next_step.discount, **meta)
+            episode_reward += next_step.reward
+            episode_step += 1
+            c.global_step += 1
+            time_step = next_step
+
+            if c.global_step >= seed_steps and c.global_step % update_every == 0:
+                self.logger.add_metrics(agent.update(replay.sample(batch_size), c.global_step, self.pretrain))
+
+            if time_step.last():
+                replay.end_episode(time_step.observation, **meta)
+                c.global_episode += 1
+                frame = self.global_frame
+                row = self.logger.log(
+                    "train",
+                    frame,
+                    {
+                        "step": c.global_step,
+                        "episode": c.global_episode,
+                        "episode_reward": episode_reward,
+                        "episode_length": episode_step * self.action_repeat,
+                        "buffer_size": len(replay),
+                        "fps": self.logger.fps(frame),
+                        "total_time": time.perf_counter() - start_time,
+                    },
+                )
+                self.logger.console("train", frame, row)
+                while pending_snapshots and frame >= pending_snapshots[0]:
+                    path = self.save_snapshot(pending_snapshots.pop(0))
+                    print(f"{self.tag} saved snapshot {path}", flush=True)
+                if checkpoint_every > 0 and frame - last_checkpoint >= checkpoint_every:
+                    self.save_checkpoint()
+                    last_checkpoint = frame
+                time_step = self.env.reset()
+                meta = method.init_meta() if method is not None else {}
+                episode_reward, episode_step = 0.0, 0
+
+    def _finish(self) -> dict[str, Any]:
+        frame = self.global_frame
+        if self.pretrain:
+            summary = {
+                "agent": self.agent_name,
+                "sr": False,
+                "domain": self.domain,
+                "seed": int(self.cfg.seed),
+                "pretrain_frames": frame,
+                "snapshots": {
+                    str(s): str(self.snapshot_dir() / f"snapshot_{s}.pt") for s in self.saved_snapshots
+                },
+            }
+            atomic_write_text(self.done_file, json.dumps(summary, indent=2) + "\n")
+            print(f"{self.tag} done: snapshots in {self.snapshot_dir()}", flush=True)
+            return summary
+        if self.last_eval is None or self.last_eval["frame"] != frame:
+            self.evaluate()
+        assert self.last_eval is not None
+        result = {
+            "agent": self.agent_name,
+            "sr": False,
+            "domain": self.domain,
+            "task": self.task,
+            "seed": int(self.cfg.seed),
+            "pretrain_frames": self.pretrain_frames,
+            "finetune_frames": frame,
+            "score": self.last_eval["episode_reward"],
+            "eval_returns": self.last_eval["returns"],
+            "snapshot": str(self.snapshot_file) if self.snapshot_file else None,
+        }
+        atomic_write_text(self.done_file, json.dumps(result, indent=2) + "\n")
+        print(f"{self.tag} done: score {result['score']:.1f}, result in {self.done_file}", flush=True)
+        return result
