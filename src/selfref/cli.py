@@ -14,11 +14,11 @@ from pathlib import Path
 
 os.environ.setdefault("HYDRA_FULL_ERROR", "0")
 
-import hydra  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
 
-from selfref.errors import ConfigError  # noqa: E402
+from selfref.errors import ConfigError
 
 CONFIG_PATH = str(Path(__file__).parent / "configs")
 
@@ -49,10 +49,24 @@ def _run(cfg: DictConfig) -> None:
 
     logging.getLogger("absl").setLevel(logging.WARNING)  # dm_control's import-time chatter
 
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        Workspace(cfg, HydraConfig.get().runtime.output_dir).run()
+        Workspace(cfg, run_dir).run()
     except ConfigError as exc:
+        _remove_empty_dirs(run_dir, stop=Path(cfg.root_dir))
         _fail(str(exc))
+
+
+def _remove_empty_dirs(path: Path, stop: Path) -> None:
+    """Undo the run directory Hydra made before we could refuse the run (only if empty)."""
+    stop = stop.resolve()
+    path = path.resolve()
+    while path != stop and stop in path.parents:
+        try:
+            path.rmdir()
+        except OSError:
+            return
+        path = path.parent
 
 
 @hydra.main(config_path=CONFIG_PATH, config_name="pretrain", version_base="1.3")
@@ -96,7 +110,9 @@ def validate_overrides(command: str, overrides: Sequence[str]) -> None:
             elif key == "task" and command == "finetune":
                 envs.domain_of(value)
             elif key == "domain" and command == "finetune":
-                raise ConfigError("finetune takes task=<task>, not domain=; the task names its domain")
+                raise ConfigError(
+                    "finetune takes task=<task>, not domain=; the task names its domain"
+                )
             elif key == "task" and command == "pretrain":
                 raise ConfigError(
                     "pretrain takes domain=<domain>, not task= (it is reward-free on the primal task)"

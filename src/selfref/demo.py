@@ -69,7 +69,9 @@ def run_demo(extra: list[str]) -> dict[str, dict]:
     print(f"  pretraining run:  {pretrain.run_dir}  (snapshots/, train.csv, tb/)")
     for name, run in runs.items():
         score = run["result"]["score"] if run["result"] else float("nan")
-        print(f"  finetune {name:5s}:  {run['run_dir']}  score {score:.1f}  (result.json, eval.csv)")
+        print(
+            f"  finetune {name:5s}:  {run['run_dir']}  score {score:.1f}  (result.json, eval.csv)"
+        )
     summary = Path(OmegaConf.to_container(_root(common))["root_dir"]) / "demo_summary.json"
     summary.parent.mkdir(parents=True, exist_ok=True)
     summary.write_text(json.dumps(runs, indent=2) + "\n")

@@ -8,13 +8,11 @@ Methods without skills inherit no-op hooks.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor, nn
-
-from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from selfref.envs import TimeStep
@@ -50,7 +48,7 @@ class URLMethod(nn.Module):
         """The skill (or empty dict) an episode starts with."""
         return {}
 
-    def update_meta(self, meta: Meta, global_step: int, time_step: "TimeStep") -> Meta:
+    def update_meta(self, meta: Meta, global_step: int, time_step: TimeStep) -> Meta:
         """Called before each action: resample the skill on the method's schedule."""
         return meta
 

@@ -56,7 +56,9 @@ class Actor(nn.Module):
         )
         self.apply(weight_init)
 
-    def forward(self, obs: Tensor, skill: Tensor | None = None, ref: Tensor | None = None) -> Tensor:
+    def forward(
+        self, obs: Tensor, skill: Tensor | None = None, ref: Tensor | None = None
+    ) -> Tensor:
         feature = self.trunk(_cat(obs, skill))
         return torch.tanh(self.policy(_cat(feature, ref)))
 
@@ -239,7 +241,10 @@ class DDPG:
 
     def snapshot_state_dict(self) -> dict[str, Any]:
         """Networks only (what finetuning needs), without optimiser moments."""
-        state: dict[str, Any] = {"actor": self.actor.state_dict(), "critic": self.critic.state_dict()}
+        state: dict[str, Any] = {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+        }
         if self.method is not None:
             state["method"] = self.method.full_state_dict()
         return state
@@ -257,7 +262,9 @@ class DDPG:
         """The URLB protocol: copy the actor (and its encoder: identity for states) and the
         critic's trunk; the Q heads, the target critic's heads and the optimisers start fresh."""
         self.actor.load_state_dict(state["actor"])
-        trunk = {k[len("trunk.") :]: v for k, v in state["critic"].items() if k.startswith("trunk.")}
+        trunk = {
+            k[len("trunk.") :]: v for k, v in state["critic"].items() if k.startswith("trunk.")
+        }
         self.critic.trunk.load_state_dict(trunk)
         self.critic_target.load_state_dict(self.critic.state_dict())
         if self.method is not None and "method" in state:

@@ -65,7 +65,10 @@ class RND(URLMethod):
         loss.backward()
         self.opt.step()
         reward = self._reward(error.detach())
-        return reward, {"intr/rnd_loss": loss.item(), "intr/rnd_error_std": self.error_rms.var.sqrt().item()}
+        return reward, {
+            "intr/rnd_loss": loss.item(),
+            "intr/rnd_error_std": self.error_rms.var.sqrt().item(),
+        }
 
     def update(self, batch: Batch, step: int) -> dict[str, float]:
         return self.update_and_reward(batch, step)[1]

@@ -5,6 +5,10 @@ action_repeat: 1
 num_seed_frames: 4000   # uniform random actions before the first update
 root_dir: runs          # every run directory lives under it
 tensorboard: true
+torch_threads: 0        # intra-op threads; 0 = PyTorch's default (one per core)
+# 'highest' = exact fp32 matmuls. 'medium' lets oneDNN (AMX/AVX512-BF16 CPUs) or CUDA use
+# bf16 inputs with fp32 accumulation: ~1.4x faster updates here, ~1e-2 relative matmul error.
+matmul_precision: highest
 checkpoint_every_frames: 100000   # resumable checkpoint (at an episode boundary); 0 = never
 keep_checkpoint: false            # delete it once the run has finished
 replay:

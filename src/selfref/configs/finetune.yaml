@@ -3,6 +3,7 @@
 defaults:
   - common
   - agent: ddpg
+  - override hydra/job_logging: stdout
   - _self_
 
 phase: finetune
@@ -25,4 +26,4 @@ hydra:
     subdir: finetune/${task}/${agent.name}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
   job:
     chdir: false
-  output_subdir: .hydra
+  output_subdir: null   # the resolved config is written as <run_dir>/config.yaml

@@ -3,6 +3,7 @@
 defaults:
   - common
   - agent: rnd
+  - override hydra/job_logging: stdout
   - _self_
 
 phase: pretrain
@@ -19,4 +20,4 @@ hydra:
     subdir: pretrain/${domain}/${agent.name}/seed${seed}
   job:
     chdir: false
-  output_subdir: .hydra
+  output_subdir: null   # the resolved config is written as <run_dir>/config.yaml

@@ -123,8 +123,8 @@ class Env:
         return self._env.task
 
     @property
-    def dm_env(self) -> dm_env.Environment:
-        """The wrapped environment, unflattened and unscaled."""
+    def unwrapped(self) -> dm_env.Environment:
+        """The wrapped dm_control environment: dict observations, unscaled actions."""
         return self._env
 
     def get_rng_state(self) -> dict[str, Any]:

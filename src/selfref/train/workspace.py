@@ -33,18 +33,24 @@ CHECKPOINT_NAME = "checkpoint.pt"
 
 
 # ------------------------------------------------------------------------------------ snapshots
-def snapshot_path(pretrain_dir: str | Path, domain: str, agent: str, seed: int, frames: int) -> Path:
+def snapshot_path(
+    pretrain_dir: str | Path, domain: str, agent: str, seed: int, frames: int
+) -> Path:
     """Where pretraining stores, and finetuning looks for, a snapshot:
     `<pretrain_dir>/<domain>/<agent>/seed<seed>/snapshots/snapshot_<frames>.pt`."""
-    return Path(pretrain_dir) / domain / agent / f"seed{seed}" / "snapshots" / f"snapshot_{frames}.pt"
+    return (
+        Path(pretrain_dir) / domain / agent / f"seed{seed}" / "snapshots" / f"snapshot_{frames}.pt"
+    )
 
 
 def load_snapshot(path: Path, agent: str, domain: str, hidden_dim: int) -> dict[str, Any]:
     """Load and check that a snapshot fits the finetuning run (agent, domain, network size)."""
     if not path.is_file():
-        available = sorted(
-            int(p.stem.split("_")[-1]) for p in path.parent.glob("snapshot_*.pt")
-        ) if path.parent.is_dir() else []
+        available = (
+            sorted(int(p.stem.split("_")[-1]) for p in path.parent.glob("snapshot_*.pt"))
+            if path.parent.is_dir()
+            else []
+        )
         where = (
             f"available frames there: {', '.join(map(str, available))}"
             if available
@@ -97,6 +103,11 @@ class Workspace:
             self.task = cfg.task
             self.domain = envs.domain_of(self.task)
         self.action_repeat: int = cfg.action_repeat
+        if cfg.matmul_precision not in ("highest", "high", "medium"):
+            raise ConfigError(
+                f"unknown matmul_precision {cfg.matmul_precision!r}; "
+                "valid choices: highest, high, medium"
+            )
         self.snapshot: dict[str, Any] | None = None
         self.snapshot_file: Path | None = None
         self.pretrain_frames = 0
@@ -105,20 +116,29 @@ class Workspace:
                 cfg.snapshot
                 if cfg.get("snapshot")
                 else snapshot_path(
-                    cfg.pretrain_dir, self.domain, self.agent_name, cfg.snapshot_seed, cfg.snapshot_ts
+                    cfg.pretrain_dir,
+                    self.domain,
+                    self.agent_name,
+                    cfg.snapshot_seed,
+                    cfg.snapshot_ts,
                 )
             )
             self.snapshot = load_snapshot(
                 self.snapshot_file, self.agent_name, self.domain, cfg.ddpg.hidden_dim
             )
             self.pretrain_frames = int(self.snapshot["frames"])
-        self.tag = f"[{self.phase} {self.task if not self.pretrain else self.domain} " \
+        self.tag = (
+            f"[{self.phase} {self.task if not self.pretrain else self.domain} "
             f"{self.agent_name} s{cfg.seed}]"
+        )
 
     # ------------------------------------------------------------------------------- set-up
     def _build(self) -> None:
         cfg = self.cfg
         set_seed(cfg.seed)
+        if cfg.torch_threads > 0:
+            torch.set_num_threads(cfg.torch_threads)
+        torch.set_float32_matmul_precision(cfg.matmul_precision)
         self.device = pick_device(cfg.device)
         self.env = envs.make(self.task, cfg.seed, self.action_repeat)
         self.eval_env = envs.make(self.task, cfg.seed + 10_000, self.action_repeat)
@@ -214,7 +234,11 @@ class Workspace:
             raise ConfigError(f"{path} is not a selfref checkpoint")
         old = ckpt["config"]
         new = OmegaConf.to_container(self.cfg, resolve=True)
-        changed = [k for k in ("phase", "agent", "domain", "task", "seed", "ddpg") if old.get(k) != new.get(k)]
+        changed = [
+            k
+            for k in ("phase", "agent", "domain", "task", "seed", "ddpg")
+            if old.get(k) != new.get(k)
+        ]
         if changed:
             raise ConfigError(
                 f"run directory {self.run_dir} holds a checkpoint of a different run "
@@ -241,7 +265,9 @@ class Workspace:
             time_step = self.eval_env.reset()
             total, length = 0.0, 0
             while not time_step.last():
-                action = self.agent.act(time_step.observation, meta, self.counters.global_step, True)
+                action = self.agent.act(
+                    time_step.observation, meta, self.counters.global_step, True
+                )
                 time_step = self.eval_env.step(action)
                 total += time_step.reward
                 length += 1
@@ -277,7 +303,10 @@ class Workspace:
             print(f"{self.tag} resuming from {ckpt} at frame {self.global_frame:,}", flush=True)
         atomic_write_text(self.run_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
         self.logger = Logger(
-            self.run_dir, self.cfg.num_train_frames, self.tag, resume_frame=self.global_frame,
+            self.run_dir,
+            self.cfg.num_train_frames,
+            self.tag,
+            resume_frame=self.global_frame,
             tb=self.cfg.tensorboard,
         )
         try:
@@ -319,7 +348,9 @@ class Workspace:
             time_step = next_step
 
             if c.global_step >= seed_steps and c.global_step % update_every == 0:
-                self.logger.add_metrics(agent.update(replay.sample(batch_size), c.global_step, self.pretrain))
+                self.logger.add_metrics(
+                    agent.update(replay.sample(batch_size), c.global_step, self.pretrain)
+                )
 
             if time_step.last():
                 replay.end_episode(time_step.observation, **meta)
@@ -359,7 +390,8 @@ class Workspace:
                 "seed": int(self.cfg.seed),
                 "pretrain_frames": frame,
                 "snapshots": {
-                    str(s): str(self.snapshot_dir() / f"snapshot_{s}.pt") for s in self.saved_snapshots
+                    str(s): str(self.snapshot_dir() / f"snapshot_{s}.pt")
+                    for s in self.saved_snapshots
                 },
             }
             atomic_write_text(self.done_file, json.dumps(summary, indent=2) + "\n")
@@ -381,5 +413,7 @@ class Workspace:
             "snapshot": str(self.snapshot_file) if self.snapshot_file else None,
         }
         atomic_write_text(self.done_file, json.dumps(result, indent=2) + "\n")
-        print(f"{self.tag} done: score {result['score']:.1f}, result in {self.done_file}", flush=True)
+        print(
+            f"{self.tag} done: score {result['score']:.1f}, result in {self.done_file}", flush=True
+        )
         return result

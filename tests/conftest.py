@@ -1,0 +1,48 @@
+"""Shared fixtures: Hydra configs composed in-process, and tiny-network overrides for fast runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from selfref.cli import CONFIG_PATH
+
+#: Overrides that keep CLI runs to seconds: tiny networks, few seed frames, no TensorBoard.
+TINY = [
+    "ddpg.hidden_dim=32",
+    "ddpg.batch_size=32",
+    "num_seed_frames=500",
+    "replay.capacity=20000",
+    "tensorboard=false",
+    "device=cpu",
+    "torch_threads=1",  # tiny networks: threads only add synchronisation
+]
+
+
+def compose_cfg(config: str, overrides: list[str]):
+    with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
+        return compose(config_name=config, overrides=overrides)
+
+
+def run_cli(
+    *args: str, cwd: Path | None = None, timeout: float = 300
+) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "selfref", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=timeout,
+    )
+
+
+@pytest.fixture
+def tiny() -> list[str]:
+    return list(TINY)

@@ -1,0 +1,215 @@
+"""DDPG backbone and RND against independent truths (hand-written formulas, fixed batches)."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from selfref.agents import RND, make_agent
+from selfref.agents.base import RunningMeanStd, URLMethod
+from selfref.agents.ddpg import DDPG, noisy_action
+from selfref.replay import Batch
+
+OBS, ACT, B = 5, 3, 64
+DDPG_CFG = dict(
+    hidden_dim=32, lr=1e-3, critic_target_tau=0.01, stddev_schedule=0.2, stddev_clip=0.3
+)
+
+
+def batch(seed: int = 0, extras: dict | None = None) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randn(B, OBS, generator=g),
+        action=torch.rand(B, ACT, generator=g) * 2 - 1,
+        reward=torch.rand(B, 1, generator=g),
+        discount=torch.full((B, 1), 0.99**3),
+        next_obs=torch.randn(B, OBS, generator=g),
+        extras=extras or {},
+        next_extras=extras or {},
+    )
+
+
+def agent(name: str = "ddpg", **kw) -> DDPG:
+    torch.manual_seed(0)
+    return make_agent(name, OBS, ACT, torch.device("cpu"), DDPG_CFG, kw, num_expl_steps=0)
+
+
+def flat(module: torch.nn.Module) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in module.parameters()])
+
+
+def test_noisy_action_is_clipped_and_bounded():
+    mu = torch.zeros(10000, 2)
+    a = noisy_action(mu, std=1.0, clip=0.3)
+    assert a.abs().max() <= 0.3 + 1e-6
+    b = noisy_action(torch.full((1000, 2), 0.95), std=1.0, clip=None)
+    assert b.max() <= 1.0 and b.min() >= -1.0
+
+
+def test_update_changes_parameters_and_target_is_polyak_average():
+    ag = agent()
+    actor0, critic0, target0 = flat(ag.actor), flat(ag.critic), flat(ag.critic_target)
+    metrics = ag.update(batch(), step=10, reward_free=False)
+    assert all(np.isfinite(v) for v in metrics.values())
+    assert not torch.equal(actor0, flat(ag.actor))
+    assert not torch.equal(critic0, flat(ag.critic))
+    expected = (1 - 0.01) * target0 + 0.01 * flat(ag.critic)
+    torch.testing.assert_close(flat(ag.critic_target), expected)
+
+
+def td_error(ag: DDPG, b: Batch) -> float:
+    with torch.no_grad():
+        torch.manual_seed(123)
+        next_a = noisy_action(ag.actor(b.next_obs), 0.2, 0.3)
+        target = b.reward + b.discount * ag.critic_target(b.next_obs, next_a).min(0).values
+        q = ag.critic(b.obs, b.action)
+        return float(((q - target) ** 2).mean())
+
+
+def test_repeated_updates_lower_td_error_on_a_fixed_batch():
+    ag = agent()
+    b = batch()
+    before = td_error(ag, b)
+    for _ in range(200):
+        ag.update_critic(b, b.reward, None, step=10)
+    assert td_error(ag, b) < 0.2 * before
+
+
+def test_actor_update_increases_q_and_leaves_critic_untouched():
+    ag = agent()
+    b = batch()
+    critic0 = flat(ag.critic)
+    with torch.no_grad():
+        q0 = ag.critic(b.obs, ag.actor(b.obs)).min(0).values.mean()
+    for _ in range(50):
+        ag.update_actor(b.obs, None, step=10)
+    with torch.no_grad():
+        q1 = ag.critic(b.obs, ag.actor(b.obs)).min(0).values.mean()
+    assert q1 > q0
+    assert torch.equal(critic0, flat(ag.critic))
+    assert all(p.grad is None for p in ag.critic.parameters())
+
+
+def test_act_respects_seed_phase_bounds_and_eval_determinism():
+    ag = make_agent("ddpg", OBS, ACT, torch.device("cpu"), DDPG_CFG, {}, num_expl_steps=100)
+    obs = np.random.randn(OBS).astype(np.float32)
+    a = ag.act(obs, {}, step=0, eval_mode=False)
+    assert a.shape == (ACT,) and np.all(np.abs(a) <= 1)
+    e1, e2 = ag.act(obs, {}, 500, True), ag.act(obs, {}, 500, True)
+    np.testing.assert_array_equal(e1, e2)
+
+
+def test_init_from_pretrained_copies_actor_and_critic_trunk_only():
+    pre, fine = agent("rnd"), agent("rnd")
+    for p in pre.critic.parameters():
+        p.data.add_(1.0)
+    fine.init_from_pretrained(pre.snapshot_state_dict())
+    torch.testing.assert_close(flat(fine.actor), flat(pre.actor))
+    torch.testing.assert_close(flat(fine.critic.trunk), flat(pre.critic.trunk))
+    assert not torch.allclose(flat(fine.critic.heads), flat(pre.critic.heads))
+    torch.testing.assert_close(flat(fine.critic_target), flat(fine.critic))
+
+
+class Skilled(URLMethod):
+    """A minimal method with skills, to check the conditioning path without a real method."""
+
+    name = "skilled"
+    skill_dim = 4
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))
+
+    def compute_reward(self, b: Batch) -> torch.Tensor:
+        return b.extras["skill"][:, :1] * 0 + 1.0
+
+    def update(self, b: Batch, step: int) -> dict[str, float]:
+        return {}
+
+
+def test_skill_is_an_extra_input_to_actor_and_critic():
+    ag = DDPG(OBS, ACT, torch.device("cpu"), method=Skilled(), hidden_dim=32)
+    assert ag.actor.trunk[0].in_features == OBS + 4
+    assert ag.critic.trunk[0].in_features == OBS + 4 + ACT
+    skill = torch.eye(4)[torch.randint(0, 4, (B,))]
+    metrics = ag.update(batch(extras={"skill": skill}), step=10, reward_free=True)
+    assert metrics["train/intr_reward"] == pytest.approx(1.0)
+    a = ag.act(np.zeros(OBS, np.float32), {"skill": np.eye(4, dtype=np.float32)[0]}, 10, True)
+    assert a.shape == (ACT,)
+
+
+# ------------------------------------------------------------------------------------------- RND
+def test_running_mean_std_matches_numpy_over_all_batches():
+    rms = RunningMeanStd((1,), epsilon=1e-12)
+    chunks = [
+        torch.randn(n, 1) * s + m for n, s, m in ((50, 1.0, 0.0), (20, 3.0, 2.0), (80, 0.5, -1))
+    ]
+    for c in chunks:
+        rms.update(c)
+    allx = torch.cat(chunks).numpy()
+    assert rms.mean.item() == pytest.approx(allx.mean(), rel=1e-4)
+    assert rms.var.item() == pytest.approx(allx.var(), rel=1e-4)
+
+
+def test_rnd_reward_is_normalised_prediction_error():
+    torch.manual_seed(0)
+    rnd = RND(OBS, ACT, hidden_dim=32, rep_dim=16)
+    b = batch()
+    # Independent computation: BatchNorm with batch statistics (biased variance), clamp ±5,
+    # squared error averaged over the representation, divided by the running std (ε-prior RMS).
+    x = b.next_obs
+    xhat = ((x - x.mean(0)) / torch.sqrt(x.var(0, unbiased=False) + 1e-5)).clamp(-5, 5)
+    with torch.no_grad():
+        err = ((rnd.predictor(xhat) - rnd.target(xhat)) ** 2).mean(-1, keepdim=True)
+    eps = 1e-4
+    var = (1.0 * eps + err.var(unbiased=False) * B + (err.mean() ** 2) * eps * B / (eps + B)) / (
+        eps + B
+    )
+    expected = err / (var.sqrt() + 1e-8)
+    reward, metrics = rnd.update_and_reward(b, step=0)
+    assert reward.shape == (B, 1) and torch.isfinite(reward).all()
+    torch.testing.assert_close(reward, expected, rtol=1e-4, atol=1e-6)
+    assert metrics["intr/rnd_loss"] == pytest.approx(err.mean().item(), rel=1e-5)
+
+
+def test_rnd_update_trains_predictor_not_target_and_reward_has_no_grad():
+    ag = agent("rnd", rep_dim=16)
+    rnd = ag.method
+    assert isinstance(rnd, RND)
+    pred0, targ0 = flat(rnd.predictor), flat(rnd.target)
+    b = batch()
+    errors = []
+    for _ in range(30):
+        reward, _ = rnd.update_and_reward(b, 0)
+        assert not reward.requires_grad
+        errors.append(rnd.prediction_error(b.next_obs).mean().item())
+    assert not torch.equal(pred0, flat(rnd.predictor))
+    assert torch.equal(targ0, flat(rnd.target))
+    assert errors[-1] < errors[0]
+    # Through the backbone: the critic's update gets no gradient path into RND's networks.
+    critic_params = set(map(id, ag.critic.parameters()))
+    assert not critic_params & set(map(id, rnd.parameters()))
+    grads_before = [p.grad for p in rnd.predictor.parameters()]
+    ag.update_critic(b, rnd.compute_reward(b), None, 10)
+    assert all(
+        (g0 is None and p.grad is None) or torch.equal(g0, p.grad)
+        for g0, p in zip(grads_before, rnd.predictor.parameters(), strict=True)
+    )
+
+
+def test_full_state_dict_round_trip_includes_optimizer():
+    a = agent("rnd", rep_dim=16)
+    for _ in range(3):
+        a.update(batch(), 10, reward_free=True)
+    b = agent("rnd", rep_dim=16)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    torch.manual_seed(5)
+    ma = a.update(batch(1), 10, reward_free=True)
+    torch.manual_seed(5)
+    mb = b.update(batch(1), 10, reward_free=True)
+    assert ma == mb
+    torch.testing.assert_close(flat(a.actor), flat(b.actor))
+    torch.testing.assert_close(flat(a.method), flat(b.method))

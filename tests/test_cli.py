@@ -1,0 +1,109 @@
+"""The real `selfref` entry points: one-line errors, Hydra options, smoke runs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import TINY, run_cli
+
+from selfref.cli import main
+
+TASK = "point_mass_maze_reach_top_left"
+
+
+@pytest.mark.parametrize(
+    ("args", "bad", "choices"),
+    [
+        (["pretrain", "agent=rndd"], "'rndd'", "rnd"),
+        (["pretrain", "agent=ddpg"], "'ddpg'", "rnd"),
+        (["finetune", "agent=foo"], "'foo'", "ddpg, rnd"),
+        (["pretrain", "domain=cheetah"], "'cheetah'", "walker, quadruped, jaco, point_mass_maze"),
+        (["finetune", "task=walker_fly"], "'walker_fly'", "walker_stand"),
+        (["finetune", "task=walker_run,walker_fly"], "'walker_fly'", "walker_stand"),
+        (["train"], "'train'", "pretrain, finetune, demo"),
+    ],
+)
+def test_bad_values_give_one_line_errors(args, bad, choices, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main([*args, f"root_dir={tmp_path}"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("selfref: error:") and bad in err and choices in err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_usage_without_arguments(capsys):
+    main([])
+    assert "selfref pretrain agent=rnd domain=walker" in capsys.readouterr().out
+
+
+def test_hydra_cfg_job_prints_resolved_defaults():
+    out = run_cli("finetune", "agent=rnd", "task=walker_run", "--cfg", "job")
+    assert out.returncode == 0, out.stderr
+    assert "num_train_frames: 100010" in out.stdout and "batch_size: 512" in out.stdout
+    out = run_cli("pretrain", "--help")
+    assert out.returncode == 0 and "pretrain" in out.stdout
+
+
+def test_cli_pretrain_finetune_and_errors_end_to_end(tmp_path):
+    root = f"root_dir={tmp_path}"
+    out = run_cli(
+        "pretrain",
+        "agent=rnd",
+        "domain=point_mass_maze",
+        "num_train_frames=1000",
+        "snapshots=[1000]",
+        "agent.rep_dim=16",
+        root,
+        *TINY,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "fps" in out.stdout and "eta" in out.stdout  # progress line
+    snap = tmp_path / "pretrain/point_mass_maze/rnd/seed0/snapshots/snapshot_1000.pt"
+    assert snap.is_file()
+
+    out = run_cli(
+        "finetune",
+        "agent=rnd",
+        f"task={TASK}",
+        "snapshot_ts=1000",
+        "num_train_frames=1000",
+        "eval_every_frames=0",
+        "num_eval_episodes=1",
+        "agent.rep_dim=16",
+        root,
+        *TINY,
+    )
+    assert out.returncode == 0, out.stderr
+    result = json.loads((tmp_path / f"finetune/{TASK}/rnd/pt1000/seed0/result.json").read_text())
+    assert result["pretrain_frames"] == 1000 and result["finetune_frames"] == 1000
+
+    # A snapshot of another domain: one line, non-zero exit, no run directory created.
+    out = run_cli("finetune", "agent=rnd", "task=walker_run", f"snapshot={snap}", root, *TINY)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        f"selfref: error: snapshot {snap} was pretrained with domain=point_mass_maze, not "
+        "domain=walker; finetune with domain=point_mass_maze or choose another snapshot"
+    ]
+    assert not (tmp_path / "finetune/walker_run").exists()
+
+
+def test_multirun_sweeps_into_per_run_directories(tmp_path):
+    out = run_cli(
+        "finetune",
+        "-m",
+        "agent=ddpg",
+        f"task={TASK}",
+        "seed=0,1",
+        "num_train_frames=500",
+        "num_seed_frames=250",
+        "eval_every_frames=0",
+        "num_eval_episodes=1",
+        f"root_dir={tmp_path}",
+        *[t for t in TINY if not t.startswith("num_seed_frames")],
+    )
+    assert out.returncode == 0, out.stderr
+    for seed in (0, 1):
+        assert (tmp_path / f"finetune/{TASK}/ddpg/pt0/seed{seed}/result.json").is_file()

@@ -1,0 +1,210 @@
+"""The training loop end to end, in-process: pretrain → snapshot → finetune, determinism,
+resume, snapshot checks."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+from conftest import compose_cfg
+
+from selfref.errors import ConfigError
+from selfref.train.workspace import Workspace, snapshot_path
+from selfref.utils import atomic_torch_save
+
+MAZE = "point_mass_maze"
+TASK = "point_mass_maze_reach_top_left"
+
+
+def pretrain(root: Path, tiny: list[str], frames: int = 2000, **extra: str) -> Workspace:
+    overrides = [
+        "agent=rnd",
+        f"domain={MAZE}",
+        f"num_train_frames={frames}",
+        f"snapshots=[{frames}]",
+        f"root_dir={root}",
+        "agent.rep_dim=16",
+        *tiny,
+        *(f"{k}={v}" for k, v in extra.items()),
+    ]
+    cfg = compose_cfg("pretrain", overrides)
+    ws = Workspace(cfg, cfg.run_dir)
+    ws.run()
+    return ws
+
+
+def finetune(root: Path, tiny: list[str], agent: str = "rnd", frames: int = 2000, **extra: str):
+    overrides = [
+        f"agent={agent}",
+        f"task={TASK}",
+        f"num_train_frames={frames}",
+        "snapshot_ts=2000",
+        "eval_every_frames=1000",
+        "num_eval_episodes=1",
+        f"root_dir={root}",
+        *tiny,
+        *(f"{k}={v}" for k, v in extra.items()),
+    ]
+    if agent == "rnd":
+        overrides.append("agent.rep_dim=16")
+    cfg = compose_cfg("finetune", overrides)
+    return Workspace(cfg, cfg.run_dir)
+
+
+def test_pretrain_then_finetune_writes_documented_outputs(tmp_path, tiny):
+    pre = pretrain(tmp_path, tiny, tensorboard="true")
+    run = tmp_path / "pretrain" / MAZE / "rnd" / "seed0"
+    assert pre.run_dir == run
+    snap = snapshot_path(tmp_path / "pretrain", MAZE, "rnd", 0, 2000)
+    assert snap.is_file()
+    assert (run / "config.yaml").is_file() and (run / "summary.json").is_file()
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    train = pd.read_csv(run / "train.csv")
+    assert list(train["frame"]) == [1000, 2000]
+    assert "intr/rnd_loss" in train.columns and "train/intr_reward" in train.columns
+    assert not (run / "checkpoint.pt").exists()  # removed once finished
+
+    ws = finetune(tmp_path, tiny)
+    result = ws.run()
+    assert result is not None
+    saved = json.loads((ws.run_dir / "result.json").read_text())
+    for key in (
+        "agent",
+        "sr",
+        "domain",
+        "task",
+        "seed",
+        "pretrain_frames",
+        "finetune_frames",
+        "score",
+    ):
+        assert key in saved
+    assert saved["agent"] == "rnd" and saved["domain"] == MAZE and saved["task"] == TASK
+    assert saved["pretrain_frames"] == 2000 and saved["finetune_frames"] == 2000
+    evals = pd.read_csv(ws.run_dir / "eval.csv")
+    assert list(evals["frame"]) == [0, 1000, 2000]
+    assert saved["score"] == pytest.approx(evals["episode_reward"].iloc[-1])
+    # The finetuned actor started from the snapshot's actor.
+    state = torch.load(snap, weights_only=True)["state"]
+    assert state["actor"].keys() == ws.agent.actor.state_dict().keys()
+
+
+def test_ddpg_from_scratch_needs_no_snapshot(tmp_path, tiny):
+    ws = finetune(tmp_path, tiny, agent="ddpg", frames=1000)
+    result = ws.run()
+    assert result["pretrain_frames"] == 0 and result["snapshot"] is None
+    assert ws.run_dir == tmp_path / "finetune" / TASK / "ddpg" / "pt0" / "seed0"
+
+
+def test_seeded_runs_are_identical(tmp_path, tiny):
+    a = pretrain(tmp_path / "a", tiny)
+    b = pretrain(tmp_path / "b", tiny)
+    ta, tb = (pd.read_csv(w.run_dir / "train.csv") for w in (a, b))
+    cols = [c for c in ta.columns if c not in ("fps", "total_time")]
+    pd.testing.assert_frame_equal(ta[cols], tb[cols])
+    sa, sb = (
+        torch.load(w.run_dir / "snapshots/snapshot_2000.pt", weights_only=True) for w in (a, b)
+    )
+    for k, v in sa["state"]["actor"].items():
+        assert torch.equal(v, sb["state"]["actor"][k])
+
+
+def test_missing_snapshot_lists_what_exists(tmp_path, tiny):
+    pretrain(tmp_path, tiny)
+    with pytest.raises(ConfigError, match=r"snapshot not found.*available frames there: 2000"):
+        finetune(tmp_path, tiny, snapshot_ts="5000")
+    with pytest.raises(ConfigError, match=r"selfref pretrain agent=rnd domain=point_mass_maze"):
+        finetune(tmp_path, tiny, seed="3")
+
+
+def test_incompatible_snapshot_is_refused(tmp_path, tiny):
+    pretrain(tmp_path, tiny)
+    snap = snapshot_path(tmp_path / "pretrain", MAZE, "rnd", 0, 2000)
+    cfg = compose_cfg("finetune", ["agent=rnd", "task=walker_run", f"snapshot={snap}", *tiny])
+    with pytest.raises(ConfigError, match=r"domain=point_mass_maze, not domain=walker"):
+        Workspace(cfg, tmp_path / "x")
+    cfg = compose_cfg(
+        "finetune", ["agent=rnd", f"task={TASK}", f"snapshot={snap}", *tiny, "ddpg.hidden_dim=64"]
+    )
+    with pytest.raises(ConfigError, match=r"hidden_dim=32, not hidden_dim=64"):
+        Workspace(cfg, tmp_path / "x")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a snapshot")
+    cfg = compose_cfg("finetune", ["agent=rnd", f"task={TASK}", f"snapshot={junk}", *tiny])
+    with pytest.raises(ConfigError, match="cannot read snapshot"):
+        Workspace(cfg, tmp_path / "x")
+    assert not (tmp_path / "x").exists()
+
+
+def test_finished_run_is_not_overwritten(tmp_path, tiny):
+    ws = finetune(tmp_path, tiny, agent="ddpg", frames=1000)
+    ws.run()
+    before = (ws.run_dir / "result.json").read_text()
+    again = finetune(tmp_path, tiny, agent="ddpg", frames=1000)
+    assert again.run() == json.loads(before)
+    assert (ws.run_dir / "result.json").read_text() == before
+
+
+def test_atomic_save_never_leaves_a_truncated_file(tmp_path, monkeypatch):
+    target = tmp_path / "snap.pt"
+    atomic_torch_save({"v": torch.ones(3)}, target)
+
+    def broken(obj, f, *a, **k):
+        f.write(b"partial")
+        raise KeyboardInterrupt  # killed mid-write
+
+    monkeypatch.setattr(torch, "save", broken)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_torch_save({"v": torch.zeros(3)}, target)
+    monkeypatch.undo()
+    assert torch.equal(torch.load(target, weights_only=True)["v"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["snap.pt"]
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "selfref", *args]
+
+
+def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path, tiny):
+    """Kill -9 a pretraining run after its first checkpoint; the same command resumes it, and
+    the final snapshot equals that of a run that was never interrupted."""
+    args = [
+        "pretrain",
+        "agent=rnd",
+        f"domain={MAZE}",
+        "num_train_frames=5000",
+        "snapshots=[5000]",
+        "checkpoint_every_frames=1000",
+        "agent.rep_dim=16",
+        *tiny,
+    ]
+    ref = pretrain(tmp_path / "ref", tiny, frames=5000, checkpoint_every_frames="1000")
+    root = tmp_path / "killed"
+    cmd = _cli(*args, f"root_dir={root}")
+    run = root / "pretrain" / MAZE / "rnd" / "seed0"
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "checkpoint.pt").exists():
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "resuming from" in out.stdout
+    a = torch.load(ref.run_dir / "snapshots/snapshot_5000.pt", weights_only=True)["state"]
+    b = torch.load(run / "snapshots/snapshot_5000.pt", weights_only=True)["state"]
+    for part in ("actor", "critic"):
+        for k, v in a[part].items():
+            assert torch.equal(v, b[part][k]), f"{part}.{k} differs after resume"
+    frames = pd.read_csv(run / "train.csv")["frame"].tolist()
+    assert frames == [1000, 2000, 3000, 4000, 5000]  # no duplicated rows from the killed part
