@@ -107,3 +107,14 @@ def test_multirun_sweeps_into_per_run_directories(tmp_path):
     assert out.returncode == 0, out.stderr
     for seed in (0, 1):
         assert (tmp_path / f"finetune/{TASK}/ddpg/pt0/seed{seed}/result.json").is_file()
+
+
+def test_demo_runs_pretrain_and_both_finetunes(tmp_path, capsys):
+    from selfref.demo import run_demo
+
+    runs = run_demo([f"root_dir={tmp_path}", *TINY], pretrain_frames=1000, finetune_frames=1000)
+    assert set(runs) == {"rnd", "ddpg"}
+    assert runs["rnd"]["result"]["pretrain_frames"] == 1000
+    out = capsys.readouterr().out
+    assert "selfref demo finished" in out and str(tmp_path) in out
+    assert (tmp_path / "demo_summary.json").is_file()

@@ -29,8 +29,8 @@ OmegaConf.register_new_resolver(
 USAGE = """usage: selfref <command> [key=value ...]
 
 commands:
-  pretrain   reward-free pretraining      selfref pretrain agent=rnd domain=walker seed=0
-  finetune   finetune on a task           selfref finetune agent=rnd task=walker_run snapshot_ts=100000
+  pretrain   reward-free pretraining  selfref pretrain agent=rnd domain=walker seed=0
+  finetune   finetune on a task     selfref finetune agent=rnd task=walker_run snapshot_ts=100000
   demo       tiny pretrain -> finetune on point_mass_maze (a few minutes on a laptop CPU)
 
 Hydra options work as usual: --help, --cfg job, -m (multirun), hydra.run.dir=...
@@ -115,7 +115,8 @@ def validate_overrides(command: str, overrides: Sequence[str]) -> None:
                 )
             elif key == "task" and command == "pretrain":
                 raise ConfigError(
-                    "pretrain takes domain=<domain>, not task= (it is reward-free on the primal task)"
+                    "pretrain takes domain=<domain>, not task= "
+                    "(it is reward-free on the domain's primal task)"
                 )
 
 

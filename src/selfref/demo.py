@@ -11,9 +11,9 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
 from selfref.cli import CONFIG_PATH
 from selfref.train.workspace import Workspace
@@ -33,7 +33,12 @@ def _workspace(config: str, overrides: list[str]) -> Workspace:
     return Workspace(cfg, cfg.run_dir)
 
 
-def run_demo(extra: list[str]) -> dict[str, dict]:
+def run_demo(
+    extra: list[str],
+    pretrain_frames: int = PRETRAIN_FRAMES,
+    finetune_frames: int = FINETUNE_FRAMES,
+) -> dict[str, dict[str, Any]]:
+    """Run the demo; `extra` overrides apply to every phase (tests pass tiny networks)."""
     start = time.perf_counter()
     common = [*DEMO_OVERRIDES, *extra]
     task = "point_mass_maze_reach_top_left"
@@ -42,25 +47,25 @@ def run_demo(extra: list[str]) -> dict[str, dict]:
         [
             "agent=rnd",
             "domain=point_mass_maze",
-            f"num_train_frames={PRETRAIN_FRAMES}",
-            f"snapshots=[{PRETRAIN_FRAMES}]",
+            f"num_train_frames={pretrain_frames}",
+            f"snapshots=[{pretrain_frames}]",
             *common,
         ],
     )
-    print(f"selfref demo: 1/3 pretraining RND on point_mass_maze ({PRETRAIN_FRAMES:,} frames)")
+    print(f"selfref demo: 1/3 pretraining RND on point_mass_maze ({pretrain_frames:,} frames)")
     pretrain.run()
     finetune_common = [
         f"task={task}",
-        f"num_train_frames={FINETUNE_FRAMES}",
-        "eval_every_frames=5000",
+        f"num_train_frames={finetune_frames}",
+        f"eval_every_frames={finetune_frames // 2}",
         "num_eval_episodes=5",
         *common,
     ]
-    runs = {}
-    print(f"selfref demo: 2/3 finetuning RND on {task} ({FINETUNE_FRAMES:,} frames)")
-    rnd = _workspace("finetune", ["agent=rnd", f"snapshot_ts={PRETRAIN_FRAMES}", *finetune_common])
+    runs: dict[str, dict[str, Any]] = {}
+    print(f"selfref demo: 2/3 finetuning RND on {task} ({finetune_frames:,} frames)")
+    rnd = _workspace("finetune", ["agent=rnd", f"snapshot_ts={pretrain_frames}", *finetune_common])
     runs["rnd"] = {"result": rnd.run(), "run_dir": str(rnd.run_dir)}
-    print(f"selfref demo: 3/3 DDPG from scratch on {task} ({FINETUNE_FRAMES:,} frames)")
+    print(f"selfref demo: 3/3 DDPG from scratch on {task} ({finetune_frames:,} frames)")
     ddpg = _workspace("finetune", ["agent=ddpg", *finetune_common])
     runs["ddpg"] = {"result": ddpg.run(), "run_dir": str(ddpg.run_dir)}
 
@@ -72,17 +77,8 @@ def run_demo(extra: list[str]) -> dict[str, dict]:
         print(
             f"  finetune {name:5s}:  {run['run_dir']}  score {score:.1f}  (result.json, eval.csv)"
         )
-    summary = Path(OmegaConf.to_container(_root(common))["root_dir"]) / "demo_summary.json"
-    summary.parent.mkdir(parents=True, exist_ok=True)
+    summary = Path(pretrain.cfg.root_dir) / "demo_summary.json"
     summary.write_text(json.dumps(runs, indent=2) + "\n")
     print(f"  summary:          {summary}")
-    print("  TensorBoard:      tensorboard --logdir " + str(summary.parent))
+    print(f"  TensorBoard:      tensorboard --logdir {pretrain.cfg.root_dir}")
     return runs
-
-
-def _root(overrides: list[str]) -> OmegaConf:
-    root = "runs/demo"
-    for item in overrides:
-        if item.startswith("root_dir="):
-            root = item.split("=", 1)[1]
-    return OmegaConf.create({"root_dir": root})

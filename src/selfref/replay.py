@@ -167,7 +167,7 @@ class ReplayBuffer:
     def state_dict(self) -> dict[str, Any]:
         """Only the written rows are saved, as tensors (loadable with `weights_only=True`)."""
         n = self.size
-        arrays = {
+        arrays: dict[str, np.ndarray] = {
             "obs": self.obs,
             "action": self.action,
             "reward": self.reward,

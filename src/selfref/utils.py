@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import random
 import re
@@ -33,7 +34,7 @@ def set_seed(seed: int) -> None:
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """Polyak averaging, fused over all parameters (one kernel per dtype instead of one per tensor)."""
+    """Polyak averaging, fused over all parameters (one kernel instead of one per tensor)."""
     with torch.no_grad():
         torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
 
@@ -100,7 +101,7 @@ def mlp(in_dim: int, hidden_dim: int, out_dim: int, depth: int = 2) -> nn.Sequen
     """`depth` hidden ReLU layers, then a linear output."""
     layers: list[nn.Module] = []
     dims = [in_dim] + [hidden_dim] * depth
-    for a, b in zip(dims[:-1], dims[1:], strict=True):
+    for a, b in itertools.pairwise(dims):
         layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(dims[-1], out_dim))
     return nn.Sequential(*layers)

@@ -74,6 +74,10 @@ class RunningMeanStd(nn.Module):
     """Running mean/variance over batches (Chan et al.'s parallel update), kept as buffers so it
     travels with the method's state dict."""
 
+    mean: Tensor
+    var: Tensor
+    count: Tensor
+
     def __init__(self, shape: tuple[int, ...] = (1,), epsilon: float = 1e-4) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(shape))

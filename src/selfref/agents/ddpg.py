@@ -9,6 +9,7 @@ the networks nor the update change when a method or an add-on is composed with t
 from __future__ import annotations
 
 import copy
+import itertools
 from typing import Any
 
 import numpy as np
@@ -72,7 +73,7 @@ class TwinHeads(nn.Module):
         dims = [in_dim, hidden_dim, hidden_dim, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for a, b in zip(dims[:-1], dims[1:], strict=True):
+        for a, b in itertools.pairwise(dims):
             w = torch.empty(num, a, b)
             for i in range(num):
                 nn.init.orthogonal_(w[i].T)  # same init as nn.Linear(a, b) with weight_init

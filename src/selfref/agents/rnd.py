@@ -33,12 +33,12 @@ class RND(URLMethod):
         self.scale, self.clip_val = scale, clip_val
         # Input normalisation by batch statistics, as in URLB: BatchNorm without affine terms.
         self.normalize = nn.BatchNorm1d(obs_dim, affine=False)
-        self.predictor = mlp(obs_dim, hidden_dim, rep_dim)
-        self.target = copy.deepcopy(self.predictor)
+        self.predictor: nn.Sequential = mlp(obs_dim, hidden_dim, rep_dim)
+        self.target: nn.Sequential = copy.deepcopy(self.predictor)
         self.predictor.apply(weight_init)
         self.target.apply(weight_init)
         self.target.requires_grad_(False)
-        self.error_rms = RunningMeanStd((1,))
+        self.error_rms: RunningMeanStd = RunningMeanStd((1,))
         self.opt = make_adam(self.predictor.parameters(), lr)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:

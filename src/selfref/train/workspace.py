@@ -54,7 +54,8 @@ def load_snapshot(path: Path, agent: str, domain: str, hidden_dim: int) -> dict[
         where = (
             f"available frames there: {', '.join(map(str, available))}"
             if available
-            else f"run `selfref pretrain agent={agent} domain={domain}` first, or pass snapshot=<path>"
+            else f"run `selfref pretrain agent={agent} domain={domain}` first, "
+            "or pass snapshot=<path>"
         )
         raise ConfigError(f"snapshot not found: {path}; {where}")
     try:
@@ -142,7 +143,8 @@ class Workspace:
         self.device = pick_device(cfg.device)
         self.env = envs.make(self.task, cfg.seed, self.action_repeat)
         self.eval_env = envs.make(self.task, cfg.seed + 10_000, self.action_repeat)
-        method_kwargs = {k: v for k, v in OmegaConf.to_container(cfg.agent).items() if k != "name"}
+        agent_cfg: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
+        method_kwargs = {k: v for k, v in agent_cfg.items() if k != "name"}
         self.agent: DDPG = make_agent(
             self.agent_name,
             self.env.obs_dim,
@@ -154,7 +156,7 @@ class Workspace:
         )
         if self.snapshot is not None:
             self.agent.init_from_pretrained(self.snapshot["state"])
-        extra_specs = {}
+        extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
         self.replay = ReplayBuffer(
@@ -232,8 +234,8 @@ class Workspace:
         ckpt = torch.load(path, map_location=self.device, weights_only=False)
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ConfigError(f"{path} is not a selfref checkpoint")
-        old = ckpt["config"]
-        new = OmegaConf.to_container(self.cfg, resolve=True)
+        old: dict[str, Any] = ckpt["config"]
+        new: dict[str, Any] = OmegaConf.to_container(self.cfg, resolve=True)  # type: ignore[assignment]
         changed = [
             k
             for k in ("phase", "agent", "domain", "task", "seed", "ddpg")
@@ -273,7 +275,7 @@ class Workspace:
                 length += 1
             returns.append(total)
             lengths.append(length * self.action_repeat)
-        result = {
+        result: dict[str, Any] = {
             "episode_reward": float(np.mean(returns)),
             "episode_length": float(np.mean(lengths)),
             "episode": self.counters.global_episode,
@@ -284,7 +286,7 @@ class Workspace:
         row = self.logger.log(
             "eval",
             self.global_frame,
-            {k: v for k, v in result.items() if k not in ("returns", "frame")},
+            {k: float(v) for k, v in result.items() if k not in ("returns", "frame")},
         )
         self.logger.console("eval", self.global_frame, row)
         self.last_eval = result

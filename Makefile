@@ -1,0 +1,28 @@
+# Convenience targets; the README's commands are the canonical ones.
+.PHONY: setup format lint type test test-slow demo bench
+
+setup:
+	python3 -m venv .venv && .venv/bin/pip install -e '.[dev,slurm]'
+
+format:
+	.venv/bin/ruff format src tests benchmarks
+	.venv/bin/ruff check --fix src tests benchmarks
+
+lint:
+	.venv/bin/ruff check src tests benchmarks
+	.venv/bin/ruff format --check src tests benchmarks
+
+type:
+	.venv/bin/mypy src/selfref
+
+test:
+	.venv/bin/pytest
+
+test-slow:
+	.venv/bin/pytest -m slow
+
+demo:
+	.venv/bin/selfref demo
+
+bench:
+	.venv/bin/python benchmarks/train_speed.py
