@@ -25,5 +25,6 @@ hydra:
     dir: ${root_dir}
     subdir: finetune/${task}/${agent.name}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
   job:
+    name: finetune
     chdir: false
   output_subdir: null   # the resolved config is written as <run_dir>/config.yaml

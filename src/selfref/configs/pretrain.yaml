@@ -19,5 +19,6 @@ hydra:
     dir: ${root_dir}
     subdir: pretrain/${domain}/${agent.name}/seed${seed}
   job:
+    name: pretrain
     chdir: false
   output_subdir: null   # the resolved config is written as <run_dir>/config.yaml

@@ -331,6 +331,7 @@ class Workspace:
         pending_snapshots = sorted(s for s in cfg.snapshots if s not in self.saved_snapshots)
         evaluating = not self.pretrain and cfg.eval_every_frames > 0
         start_time = time.perf_counter()
+        clock = time.perf_counter
 
         time_step = self.env.reset()
         meta = method.init_meta() if method is not None else {}
@@ -341,18 +342,27 @@ class Workspace:
                 self.next_eval_frame = self.global_frame + cfg.eval_every_frames
             if method is not None:
                 meta = method.update_meta(meta, c.global_step, time_step)
+            t0 = clock()
             action = agent.act(time_step.observation, meta, c.global_step, eval_mode=False)
+            t1 = clock()
             next_step = self.env.step(action)
+            t2 = clock()
             replay.add(time_step.observation, action, next_step.reward, next_step.discount, **meta)
             episode_reward += next_step.reward
             episode_step += 1
             c.global_step += 1
             time_step = next_step
+            # Where the time goes (ms per call), logged with each episode: the benchmark's floor.
+            timings = {"time/act_ms": (t1 - t0) * 1e3, "time/env_step_ms": (t2 - t1) * 1e3}
 
             if c.global_step >= seed_steps and c.global_step % update_every == 0:
-                self.logger.add_metrics(
-                    agent.update(replay.sample(batch_size), c.global_step, self.pretrain)
-                )
+                t3 = clock()
+                batch = replay.sample(batch_size)
+                t4 = clock()
+                self.logger.add_metrics(agent.update(batch, c.global_step, self.pretrain))
+                timings["time/sample_ms"] = (t4 - t3) * 1e3
+                timings["time/update_ms"] = (clock() - t4) * 1e3
+            self.logger.add_metrics(timings)
 
             if time_step.last():
                 replay.end_episode(time_step.observation, **meta)
