@@ -108,7 +108,7 @@ def test_seeded_runs_are_identical(tmp_path, tiny):
     a = pretrain(tmp_path / "a", tiny)
     b = pretrain(tmp_path / "b", tiny)
     ta, tb = (pd.read_csv(w.run_dir / "train.csv") for w in (a, b))
-    cols = [c for c in ta.columns if c not in ("fps", "total_time")]
+    cols = [c for c in ta.columns if c not in ("fps", "total_time") and not c.startswith("time/")]
     pd.testing.assert_frame_equal(ta[cols], tb[cols])
     sa, sb = (
         torch.load(w.run_dir / "snapshots/snapshot_2000.pt", weights_only=True) for w in (a, b)
@@ -208,3 +208,20 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path, tiny):
             assert torch.equal(v, b[part][k]), f"{part}.{k} differs after resume"
     frames = pd.read_csv(run / "train.csv")["frame"].tolist()
     assert frames == [1000, 2000, 3000, 4000, 5000]  # no duplicated rows from the killed part
+
+
+def test_snapshot_round_trip_restores_pretrained_networks(tmp_path, tiny):
+    pre = pretrain(tmp_path, tiny)
+    snap_file = snapshot_path(tmp_path / "pretrain", MAZE, "rnd", 0, 2000)
+    from selfref.train.workspace import load_snapshot
+
+    snap = load_snapshot(snap_file, "rnd", MAZE, hidden_dim=32)
+    assert snap["frames"] == 2000 and snap["seed"] == 0 and snap["sr"] is False
+    fresh = finetune(tmp_path, tiny)
+    fresh._build()  # builds the agent and applies the snapshot, as run() does
+    for name, value in pre.agent.actor.state_dict().items():
+        assert torch.equal(value, fresh.agent.actor.state_dict()[name]), name
+    for name, value in pre.agent.critic.trunk.state_dict().items():
+        assert torch.equal(value, fresh.agent.critic.trunk.state_dict()[name]), name
+    for name, value in pre.agent.method.state_dict().items():
+        assert torch.equal(value, fresh.agent.method.state_dict()[name]), name
