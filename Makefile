@@ -5,12 +5,12 @@ setup:
 	python3 -m venv .venv && .venv/bin/pip install -e '.[dev,slurm]'
 
 format:
-	.venv/bin/ruff format src tests benchmarks
-	.venv/bin/ruff check --fix src tests benchmarks
+	.venv/bin/ruff format src tests benchmarks experiments
+	.venv/bin/ruff check --fix src tests benchmarks experiments
 
 lint:
-	.venv/bin/ruff check src tests benchmarks
-	.venv/bin/ruff format --check src tests benchmarks
+	.venv/bin/ruff check src tests benchmarks experiments
+	.venv/bin/ruff format --check src tests benchmarks experiments
 
 type:
 	.venv/bin/mypy src/selfref
