@@ -225,3 +225,19 @@ def test_snapshot_round_trip_restores_pretrained_networks(tmp_path, tiny):
         assert torch.equal(value, fresh.agent.critic.trunk.state_dict()[name]), name
     for name, value in pre.agent.method.state_dict().items():
         assert torch.equal(value, fresh.agent.method.state_dict()[name]), name
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("replay.nstep=0", r"replay.nstep=0 is invalid; valid values: integers >= 1"),
+        ("ddpg.batch_size=-4", r"ddpg.batch_size=-4 is invalid"),
+        ("replay.discount=1.5", r"replay.discount=1.5 is invalid; valid range: \(0, 1\]"),
+        ("matmul_precision=fast", r"'fast'; valid choices: highest, high, medium"),
+    ],
+)
+def test_bad_numbers_are_refused_before_anything_is_written(tmp_path, tiny, override, message):
+    cfg = compose_cfg("finetune", ["agent=ddpg", f"task={TASK}", *tiny, override])
+    with pytest.raises(ConfigError, match=message):
+        Workspace(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

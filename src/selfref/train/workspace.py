@@ -73,6 +73,23 @@ def load_snapshot(path: Path, agent: str, domain: str, hidden_dim: int) -> dict[
     return snap
 
 
+def _check_positive(cfg: DictConfig) -> None:
+    for key in (
+        "action_repeat",
+        "num_train_frames",
+        "replay.capacity",
+        "replay.nstep",
+        "ddpg.hidden_dim",
+        "ddpg.batch_size",
+        "ddpg.update_every_steps",
+    ):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, int) or value < 1:
+            raise ConfigError(f"{key}={value!r} is invalid; valid values: integers >= 1")
+    if not 0.0 < cfg.replay.discount <= 1.0:
+        raise ConfigError(f"replay.discount={cfg.replay.discount} is invalid; valid range: (0, 1]")
+
+
 # ------------------------------------------------------------------------------------- the loop
 @dataclass
 class Counters:
@@ -104,6 +121,7 @@ class Workspace:
             self.task = cfg.task
             self.domain = envs.domain_of(self.task)
         self.action_repeat: int = cfg.action_repeat
+        _check_positive(cfg)
         if cfg.matmul_precision not in ("highest", "high", "medium"):
             raise ConfigError(
                 f"unknown matmul_precision {cfg.matmul_precision!r}; "
