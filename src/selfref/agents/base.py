@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 if TYPE_CHECKING:
     from selfref.envs import TimeStep
-from selfref.replay import Batch
+from selfref.replay import Batch, ReplayBuffer
 
 Meta = dict[str, np.ndarray]
 
@@ -51,6 +51,22 @@ class URLMethod(nn.Module):
     def update_meta(self, meta: Meta, global_step: int, time_step: TimeStep) -> Meta:
         """Called before each action: resample the skill on the method's schedule."""
         return meta
+
+    # --------------------------------------------------------------- finetuning skill choice
+    #: Set by `start_finetune`: skill methods switch to their finetuning logic (a fixed skill, a
+    #: search over the seed frames, a regression of the task reward).
+    finetuning: bool = False
+
+    def start_finetune(self, num_seed_steps: int) -> None:
+        """Called at the start (and on every resume) of finetuning; must not reset state that a
+        checkpoint restored, so keep search state in buffers created in `__init__`."""
+        self.finetuning = True
+
+    def observe_episode(self, meta: Meta, episode_return: float) -> None:
+        """After each training episode, with the skill it ran: for skill search by return."""
+
+    def finetune_step(self, replay: ReplayBuffer, global_step: int) -> None:
+        """Once per finetuning step, after the transition is stored (e.g. APS's regression)."""
 
     # -------------------------------------------------------------------------------- snapshots
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:

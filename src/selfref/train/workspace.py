@@ -351,6 +351,8 @@ class Workspace:
         start_time = time.perf_counter()
         clock = time.perf_counter
 
+        if method is not None and not self.pretrain:
+            method.start_finetune(seed_steps)
         time_step = self.env.reset()
         meta = method.init_meta() if method is not None else {}
         episode_reward, episode_step = 0.0, 0
@@ -370,6 +372,8 @@ class Workspace:
             episode_step += 1
             c.global_step += 1
             time_step = next_step
+            if method is not None and not self.pretrain:
+                method.finetune_step(replay, c.global_step)
             # Where the time goes (ms per call), logged with each episode: the benchmark's floor.
             timings = {"time/act_ms": (t1 - t0) * 1e3, "time/env_step_ms": (t2 - t1) * 1e3}
 
@@ -384,6 +388,8 @@ class Workspace:
 
             if time_step.last():
                 replay.end_episode(time_step.observation, **meta)
+                if method is not None:
+                    method.observe_episode(meta, episode_reward)
                 c.global_episode += 1
                 frame = self.global_frame
                 row = self.logger.log(
