@@ -1,0 +1,41 @@
+"""The particle-based entropy reward shared by APT, APS, CIC and MOSS (Liu & Abbeel, 2021).
+
+r(s) = log(c + mean_{j ≤ k} d_j(s) / mean_running(d)), with d_j the distance from s to its j-th
+nearest neighbour among the batch's states in representation space (the state itself, at distance
+0, counts as one of the k, as in URLB).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from selfref.agents.base import RunningMeanStd
+
+
+def knn_distances(source: Tensor, target: Tensor, k: int) -> Tensor:
+    """(B1, k) Euclidean distances from each source row to its k nearest target rows, ascending."""
+    dist = torch.cdist(source, target)
+    return dist.topk(k, dim=1, largest=False, sorted=True).values
+
+
+def particle_entropy_reward(
+    source: Tensor,
+    target: Tensor,
+    k: int = 12,
+    average: bool = True,
+    clip: float = 0.0,
+    rms: RunningMeanStd | None = None,
+    c: float = 1.0,
+) -> Tensor:
+    """APT's reward, (B1, 1). With `average`, over the k nearest distances, else the k-th only;
+    distances are divided by their running mean (`rms`) and shifted down by `clip`, floored at 0."""
+    dist = knn_distances(source, target, k)
+    if not average:
+        dist = dist[:, -1:]
+    flat = dist.reshape(-1, 1)
+    if rms is not None:
+        rms.update(flat)
+        flat = flat / rms.mean
+    flat = (flat - clip).clamp_min(0.0)
+    return torch.log(c + flat.reshape(dist.shape).mean(dim=1, keepdim=True))
