@@ -15,7 +15,7 @@ from selfref.agents.base import RunningMeanStd
 
 def knn_distances(source: Tensor, target: Tensor, k: int) -> Tensor:
     """(B1, k) Euclidean distances from each source row to its k nearest target rows, ascending."""
-    dist = torch.cdist(source, target, compute_mode="donot_use_mm_for_euclid_dist")
+    dist = torch.cdist(source, target)  # matmul form: fast at 512 × 512 × 512-d
     return dist.topk(k, dim=1, largest=False, sorted=True).values
 
 
