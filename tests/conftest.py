@@ -8,9 +8,14 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from selfref.cli import CONFIG_PATH
+
+# Unit tests use tiny tensors: extra intra-op threads only add synchronisation (and on a shared
+# 2-core machine, oversubscription).
+torch.set_num_threads(1)
 
 #: Overrides that keep CLI runs to seconds: tiny networks, few seed frames, no TensorBoard.
 TINY = [
