@@ -64,20 +64,31 @@ class _ListWriter:
 
 class Logger:
     def __init__(
-        self, run_dir: Path, total_frames: int, tag: str, resume_frame: int = 0, tb: bool = True
+        self,
+        run_dir: Path,
+        total_frames: int,
+        tag: str,
+        resume_frame: int = 0,
+        next_eval_frame: int = 0,
+        tb: bool = True,
     ) -> None:
+        """On resume from a checkpoint at `resume_frame`, train rows after it and eval rows from
+        `next_eval_frame` on (evaluations the checkpoint had not yet done) are dropped."""
         self.run_dir = run_dir
         self.total_frames, self.tag = total_frames, tag
         self.csv = {"train": CSVLog(run_dir / "train.csv"), "eval": CSVLog(run_dir / "eval.csv")}
-        for log in self.csv.values():
-            if log.rows:
-                log.truncate_after(resume_frame)
+        if self.csv["train"].rows:
+            self.csv["train"].truncate_after(resume_frame)
+        if self.csv["eval"].rows:
+            self.csv["eval"].truncate_after(min(resume_frame, next_eval_frame - 1))
         self.meters: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])  # type: ignore[arg-type]
         self.writer = None
         if tb:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=resume_frame or None)
+            # Events after the checkpoint's frame are from the killed part of the run.
+            purge = resume_frame + 1 if resume_frame else None
+            self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=purge)
         self._last_time = time.perf_counter()
         self._last_frame = resume_frame
 

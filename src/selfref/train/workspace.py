@@ -327,6 +327,7 @@ class Workspace:
             self.cfg.num_train_frames,
             self.tag,
             resume_frame=self.global_frame,
+            next_eval_frame=self.next_eval_frame,
             tb=self.cfg.tensorboard,
         )
         try:
