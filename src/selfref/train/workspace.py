@@ -434,7 +434,10 @@ class Workspace:
             atomic_write_text(self.done_file, json.dumps(summary, indent=2) + "\n")
             print(f"{self.tag} done: snapshots in {self.snapshot_dir()}", flush=True)
             return summary
-        if self.last_eval is None or self.last_eval["frame"] != frame:
+        # The final evaluation gives the score. URLB's 100,010 frames end 10 steps after the
+        # evaluation at 100k, which stays the final one: evaluate again only if one is overdue.
+        every = self.cfg.eval_every_frames
+        if self.last_eval is None or every <= 0 or frame - self.last_eval["frame"] >= every:
             self.evaluate()
         assert self.last_eval is not None
         result = {
