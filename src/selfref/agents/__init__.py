@@ -8,10 +8,11 @@ import torch
 
 from selfref.agents.base import URLMethod
 from selfref.agents.ddpg import DDPG
+from selfref.agents.proto import ProtoRL
 from selfref.agents.rnd import RND
 from selfref.errors import ConfigError
 
-METHODS: dict[str, type[URLMethod]] = {cls.name: cls for cls in (RND,)}
+METHODS: dict[str, type[URLMethod]] = {cls.name: cls for cls in (RND, ProtoRL)}
 AGENTS: tuple[str, ...] = ("ddpg", *METHODS)
 
 
@@ -50,4 +51,13 @@ def make_agent(
     )
 
 
-__all__ = ["AGENTS", "DDPG", "METHODS", "RND", "URLMethod", "check_agent", "make_agent"]
+__all__ = [
+    "AGENTS",
+    "DDPG",
+    "METHODS",
+    "RND",
+    "ProtoRL",
+    "URLMethod",
+    "check_agent",
+    "make_agent",
+]
