@@ -17,7 +17,7 @@ TASK = "point_mass_maze_reach_top_left"
     [
         (["pretrain", "agent=rndd"], "'rndd'", "rnd"),
         (["pretrain", "agent=ddpg"], "'ddpg'", "rnd"),
-        (["finetune", "agent=foo"], "'foo'", "ddpg, rnd"),
+        (["finetune", "agent=foo"], "'foo'", "ddpg, icm, disagreement, rnd, apt"),
         (["pretrain", "domain=cheetah"], "'cheetah'", "walker, quadruped, jaco, point_mass_maze"),
         (["finetune", "task=walker_fly"], "'walker_fly'", "walker_stand"),
         (["finetune", "task=walker_run,walker_fly"], "'walker_fly'", "walker_stand"),

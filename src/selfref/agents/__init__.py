@@ -6,13 +6,34 @@ from typing import Any
 
 import torch
 
+from selfref.agents.aps import APS
+from selfref.agents.apt import APT
 from selfref.agents.base import URLMethod
+from selfref.agents.cic import CIC
 from selfref.agents.ddpg import DDPG
+from selfref.agents.diayn import DIAYN
+from selfref.agents.disagreement import Disagreement
+from selfref.agents.icm import ICM
+from selfref.agents.moss import MOSS
 from selfref.agents.proto import ProtoRL
 from selfref.agents.rnd import RND
+from selfref.agents.smm import SMM
 from selfref.errors import ConfigError
 
-METHODS: dict[str, type[URLMethod]] = {cls.name: cls for cls in (RND, ProtoRL)}
+#: In the paper's order: knowledge-based, data-based, competence-based.
+_ORDER: tuple[type[URLMethod], ...] = (
+    ICM,
+    Disagreement,
+    RND,
+    APT,
+    ProtoRL,
+    DIAYN,
+    SMM,
+    APS,
+    CIC,
+    MOSS,
+)
+METHODS: dict[str, type[URLMethod]] = {cls.name: cls for cls in _ORDER}
 AGENTS: tuple[str, ...] = ("ddpg", *METHODS)
 
 
@@ -53,9 +74,17 @@ def make_agent(
 
 __all__ = [
     "AGENTS",
+    "APS",
+    "APT",
+    "CIC",
     "DDPG",
+    "DIAYN",
+    "ICM",
     "METHODS",
+    "MOSS",
     "RND",
+    "SMM",
+    "Disagreement",
     "ProtoRL",
     "URLMethod",
     "check_agent",

@@ -62,6 +62,13 @@ class URLMethod(nn.Module):
         checkpoint restored, so keep search state in buffers created in `__init__`."""
         self.finetuning = True
 
+    @property
+    def searching(self) -> bool:
+        """True while a finetuning skill search by episode return is running. The backbone then
+        acts with the policy even during the seed frames: scoring skills by the returns of
+        uniform-random actions would compare noise."""
+        return False
+
     def observe_episode(self, meta: Meta, episode_return: float) -> None:
         """After each training episode, with the skill it ran: for skill search by return."""
 

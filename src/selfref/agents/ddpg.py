@@ -159,8 +159,10 @@ class DDPG:
     def act(
         self, obs: np.ndarray, meta: dict[str, np.ndarray], step: int, eval_mode: bool
     ) -> np.ndarray:
-        """Uniform random during the first `num_expl_steps`, then mean (+ noise unless eval)."""
-        if not eval_mode and step < self.num_expl_steps:
+        """Uniform random during the first `num_expl_steps` (unless the method is searching
+        skills by return in finetuning), then mean (+ noise unless eval)."""
+        searching = self.method is not None and self.method.finetuning and self.method.searching
+        if not eval_mode and step < self.num_expl_steps and not searching:
             return np.random.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
         with torch.inference_mode():
             obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)

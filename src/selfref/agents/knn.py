@@ -7,16 +7,36 @@ nearest neighbour among the batch's states in representation space (the state it
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 from torch import Tensor
 
 from selfref.agents.base import RunningMeanStd
 
 
+@contextmanager
+def _exact_matmul() -> Iterator[None]:
+    previous = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("highest")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(previous)
+
+
 def knn_distances(source: Tensor, target: Tensor, k: int) -> Tensor:
-    """(B1, k) Euclidean distances from each source row to its k nearest target rows, ascending."""
-    dist = torch.cdist(source, target)  # matmul form: fast at 512 × 512 × 512-d
-    return dist.topk(k, dim=1, largest=False, sorted=True).values
+    """(B1, k) Euclidean distances from each source row to its k nearest target rows, ascending.
+
+    The neighbours are chosen with cdist's matmul form (fast at 512 × 512 × 512-d; exact fp32
+    even under `matmul_precision=medium`, where bf16 would scramble the ranking), then their
+    distances are recomputed from the differences, so that a state's distance to itself is 0 and
+    near-duplicates are not off by the matmul form's cancellation error."""
+    with _exact_matmul():
+        idx = torch.cdist(source, target).topk(k, dim=1, largest=False, sorted=False).indices
+    exact = (source.unsqueeze(1) - target[idx]).norm(dim=-1)
+    return exact.sort(dim=1).values
 
 
 def particle_entropy_reward(

@@ -173,7 +173,14 @@ class Workspace:
             num_expl_steps=cfg.num_seed_frames // self.action_repeat,
         )
         if self.snapshot is not None:
-            self.agent.init_from_pretrained(self.snapshot["state"])
+            try:
+                self.agent.init_from_pretrained(self.snapshot["state"])
+            except RuntimeError as exc:  # e.g. another agent.* architecture switch
+                first = str(exc).strip().splitlines()[0]
+                raise ConfigError(
+                    f"snapshot {self.snapshot_file} does not fit agent={self.agent_name} with "
+                    f"these agent.* settings (pretrain and finetune with the same ones): {first}"
+                ) from None
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)

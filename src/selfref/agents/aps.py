@@ -1,0 +1,152 @@
+"""APS — Active Pretraining with Successor Features (Liu & Abbeel, 2021, arXiv:2108.13956).
+
+Features φ(s) (L2-normalised, dim `sf_dim`) are trained to align with a task vector w, a random
+unit vector resampled every `update_task_every_step` steps and fed to the agent as its skill. The
+reward adds APT's particle entropy of φ(s′) (exploration) to w·φ(s′)/‖φ(s′)‖ (exploitation of w).
+Finetuning regresses the task reward on φ(s′) over the first `num_init_steps` transitions after
+the seed frames and keeps that w fixed. Deviations (docs/methods/aps.md): the critic takes w as an
+input (URLB: successor features ψ with Q = w·ψ); the fit is done once, with the one-step reward
+on φ(next state) (URLB refitted every 5 steps, n-step reward on φ(state), `lstsq` args swapped).
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from selfref.agents.base import Meta, RunningMeanStd, URLMethod
+from selfref.agents.knn import particle_entropy_reward
+from selfref.replay import Batch, ReplayBuffer
+from selfref.utils import make_adam, mlp, weight_init
+
+if TYPE_CHECKING:
+    from selfref.envs import TimeStep
+
+
+def random_unit_vector(dim: int) -> np.ndarray:
+    w = np.random.randn(dim).astype(np.float32)
+    return w / np.linalg.norm(w)
+
+
+class APS(URLMethod):
+    name = "aps"
+
+    task: Tensor
+    fitted: Tensor
+    start_row: Tensor
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden_dim: int = 256,
+        sf_dim: int = 10,
+        update_task_every_step: int = 5,
+        lr: float = 1e-4,
+        knn_k: int = 12,
+        knn_avg: bool = True,
+        knn_rms: bool = True,
+        knn_clip: float = 1e-4,
+        num_init_steps: int = 4096,
+    ) -> None:
+        super().__init__()
+        self.skill_dim, self.update_task_every_step = sf_dim, update_task_every_step
+        self.knn_k, self.knn_avg, self.knn_clip = knn_k, knn_avg, knn_clip
+        self.num_init_steps, self.num_seed_steps = num_init_steps, 0
+        self.phi = mlp(obs_dim, hidden_dim, sf_dim).apply(weight_init)
+        self.rms: RunningMeanStd | None = RunningMeanStd((1,)) if knn_rms else None
+        self.opt = make_adam(self.phi.parameters(), lr)
+        # Finetuning state, as buffers so that a checkpoint restores it.
+        self.register_buffer("task", torch.zeros(sf_dim))  # the regressed w
+        self.register_buffer("fitted", torch.tensor(False))
+        self.register_buffer("start_row", torch.tensor(-1))  # first post-seed transition's row
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"phi": self.opt}
+
+    def features(self, obs: Tensor) -> Tensor:
+        return F.normalize(self.phi(obs), dim=-1)
+
+    def _reward(self, rep: Tensor, task: Tensor) -> tuple[Tensor, Tensor]:
+        """(entropy reward on the raw features, w·φ/‖φ‖), each (B, 1)."""
+        ent = particle_entropy_reward(rep, rep, self.knn_k, self.knn_avg, self.knn_clip, self.rms)
+        sf = (task * F.normalize(rep, dim=-1)).sum(dim=-1, keepdim=True)
+        return ent, sf
+
+    def update_and_reward(self, batch: Batch, step: int) -> tuple[Tensor, dict[str, float]]:
+        """Loss and reward share one forward of φ(s′); the reward uses the pre-update features
+        (URLB recomputes them after the update)."""
+        task = batch.extras["skill"]
+        rep = self.phi(batch.next_obs)
+        loss = -(task * F.normalize(rep, dim=-1)).sum(dim=-1).mean()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        with torch.no_grad():
+            ent, sf = self._reward(rep.detach(), task)
+        return ent + sf, {
+            "intr/aps_loss": loss.item(),
+            "intr/aps_ent_reward": ent.mean().item(),
+            "intr/aps_sf_reward": sf.mean().item(),
+        }
+
+    def update(self, batch: Batch, step: int) -> dict[str, float]:
+        return self.update_and_reward(batch, step)[1]
+
+    @torch.no_grad()
+    def compute_reward(self, batch: Batch) -> Tensor:
+        ent, sf = self._reward(self.phi(batch.next_obs), batch.extras["skill"])
+        return ent + sf
+
+    # ------------------------------------------------------------------------------ skills
+    def init_meta(self) -> Meta:
+        if bool(self.fitted):
+            return {"skill": self.task.cpu().numpy().copy()}
+        return {"skill": random_unit_vector(self.skill_dim)}
+
+    def update_meta(self, meta: Meta, global_step: int, time_step: TimeStep) -> Meta:
+        if bool(self.fitted) or global_step % self.update_task_every_step == 0:
+            return self.init_meta()
+        return meta
+
+    # ------------------------------------------------------------------------- finetuning
+    def start_finetune(self, num_seed_steps: int) -> None:
+        super().start_finetune(num_seed_steps)
+        self.num_seed_steps = num_seed_steps
+
+    def finetune_step(self, replay: ReplayBuffer, global_step: int) -> None:
+        """Called after each stored transition. The transition acted at step `num_seed_steps`
+        (the first after the seed frames) is the newest row when `global_step` is one more; the
+        fit runs as soon as `num_init_steps` transitions from there on are complete."""
+        if bool(self.fitted) or global_step <= self.num_seed_steps:
+            return
+        if int(self.start_row) < 0:
+            self.start_row.fill_((replay.cursor - 1) % replay.capacity)
+        if global_step - self.num_seed_steps <= self.num_init_steps:
+            return  # fewer than num_init_steps complete transitions since the seed frames
+        count = (replay.cursor - int(self.start_row)) % replay.capacity
+        rows = (int(self.start_row) + np.arange(count)) % replay.capacity
+        valid = rows[replay.episode[rows] == replay.episode[(rows + 1) % replay.capacity]]
+        if len(valid) < self.num_init_steps:
+            return
+        valid = valid[: self.num_init_steps]
+        next_obs = torch.as_tensor(replay.obs[(valid + 1) % replay.capacity])
+        reward = torch.as_tensor(replay.reward[valid]).unsqueeze(1)
+        self.fit_task(next_obs.to(self.task.device), reward.to(self.task.device))
+
+    @torch.no_grad()
+    def fit_task(self, next_obs: Tensor, reward: Tensor) -> None:
+        """w = argmin ‖Φw − r‖² (Φ: N × sf_dim features, r: N × 1), normalised to unit length
+        as URLB; a zero solution (no task reward seen yet) falls back to a random unit w."""
+        w = torch.linalg.lstsq(self.features(next_obs), reward).solution[:, 0]
+        norm = w.norm()
+        if not torch.isfinite(norm) or norm < 1e-8:
+            warnings.warn("APS: degenerate task regression; keeping a random w", stacklevel=3)
+            w, norm = torch.as_tensor(random_unit_vector(self.skill_dim)), torch.tensor(1.0)
+        self.task.copy_(w / norm)
+        self.fitted.fill_(True)

@@ -1,0 +1,120 @@
+"""APT — Behavior From the Void: Unsupervised Active Pre-Training (Liu & Abbeel, 2021,
+arXiv:2103.04551), in URLB's states form (`icm_apt`, or `ind_apt` with the raw state).
+
+The reward is a particle-based entropy estimate: the log of the mean distance from a state to its
+k nearest neighbours among the batch's states, distances divided by their running mean. The space
+the distances are taken in is `representation`:
+
+* `icm` (URLB's `icm_apt`): φ(s) = tanh(LayerNorm(W s)) of size `rep_dim`, learned with ICM's
+  losses (a forward model f(φ(s), a) → φ(s′) and an inverse model g(φ(s), φ(s′)) → a; both losses
+  train φ, the forward target φ(s′) included, as in URLB: the inverse loss keeps φ from collapsing);
+* `state` (URLB's `ind_apt`): the raw state, nothing learned.
+
+The particle is the next state s′ (the batch's `next_obs`, n = 3 steps later), so the reward of a
+transition is the novelty of where it leads; URLB's `icm_apt` scores φ(s) of the current state.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from selfref.agents.base import RunningMeanStd, URLMethod
+from selfref.agents.knn import particle_entropy_reward
+from selfref.errors import ConfigError
+from selfref.replay import Batch
+from selfref.utils import make_adam, weight_init
+
+REPRESENTATIONS = ("icm", "state")
+
+
+class APT(URLMethod):
+    name = "apt"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden_dim: int = 256,
+        representation: str = "icm",
+        rep_dim: int = 512,
+        lr: float = 1e-4,
+        knn_k: int = 12,
+        knn_avg: bool = True,
+        knn_clip: float = 0.0,
+        knn_rms: bool = True,
+    ) -> None:
+        super().__init__()
+        if representation not in REPRESENTATIONS:
+            raise ConfigError(
+                f"agent.representation={representation!r} is invalid; "
+                f"valid choices: {', '.join(REPRESENTATIONS)}"
+            )
+        self.representation = representation
+        self.knn_k, self.knn_avg, self.knn_clip = knn_k, knn_avg, knn_clip
+        self.knn_rms: RunningMeanStd | None = RunningMeanStd((1,)) if knn_rms else None
+        self.opt: torch.optim.Optimizer | None = None
+        if representation == "icm":
+            self.trunk = nn.Sequential(
+                nn.Linear(obs_dim, rep_dim), nn.LayerNorm(rep_dim), nn.Tanh()
+            )
+            self.forward_net = nn.Sequential(
+                nn.Linear(rep_dim + action_dim, hidden_dim),
+                nn.ReLU(),
+                nn.Linear(hidden_dim, rep_dim),
+            )
+            self.inverse_net = nn.Sequential(
+                nn.Linear(2 * rep_dim, hidden_dim),
+                nn.ReLU(),
+                nn.Linear(hidden_dim, action_dim),
+                nn.Tanh(),
+            )
+            self.apply(weight_init)
+            self.opt = make_adam(self.parameters(), lr)
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"icm": self.opt} if self.opt is not None else {}
+
+    def rep(self, obs: Tensor) -> Tensor:
+        """The space the particles live in: φ(obs), or obs itself."""
+        return self.trunk(obs) if self.representation == "icm" else obs
+
+    def entropy_reward(self, rep: Tensor) -> Tensor:
+        """kNN particle entropy of each row among the batch's rows (updates the running mean)."""
+        return particle_entropy_reward(
+            rep, rep, k=self.knn_k, average=self.knn_avg, clip=self.knn_clip, rms=self.knn_rms
+        )
+
+    def update_and_reward(self, batch: Batch, step: int) -> tuple[Tensor, dict[str, float]]:
+        """One ICM step on φ, and the reward on the φ(s′) of that same forward pass (pre-update;
+        URLB re-encodes after the step)."""
+        metrics: dict[str, float] = {}
+        if self.opt is None:
+            next_rep = batch.next_obs
+        else:
+            rep, next_rep = self.trunk(batch.obs), self.trunk(batch.next_obs)
+            pred_next = self.forward_net(torch.cat([rep, batch.action], dim=-1))
+            pred_action = self.inverse_net(torch.cat([rep, next_rep], dim=-1))
+            forward_error = (pred_next - next_rep).norm(dim=-1).mean()
+            inverse_error = (pred_action - batch.action).norm(dim=-1).mean()
+            loss = forward_error + inverse_error
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            metrics = {
+                "intr/apt_loss": loss.item(),
+                "intr/apt_forward_error": forward_error.item(),
+                "intr/apt_inverse_error": inverse_error.item(),
+            }
+        with torch.no_grad():
+            reward = self.entropy_reward(next_rep.detach())
+        if self.knn_rms is not None:
+            metrics["intr/apt_knn_mean"] = self.knn_rms.mean.item()
+        return reward, metrics
+
+    def update(self, batch: Batch, step: int) -> dict[str, float]:
+        return self.update_and_reward(batch, step)[1]
+
+    def compute_reward(self, batch: Batch) -> Tensor:
+        with torch.no_grad():
+            return self.entropy_reward(self.rep(batch.next_obs))

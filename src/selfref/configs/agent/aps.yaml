@@ -1,0 +1,10 @@
+# APS (Liu & Abbeel, 2021). Only APS's own hyperparameters (URLB's aps.yaml); DDPG's are in common.yaml.
+name: aps
+sf_dim: 10                    # successor-feature / task dimension (= skill_dim)
+update_task_every_step: 5     # pretraining: a new random unit w every 5 steps
+lr: 1.0e-4
+knn_k: 12
+knn_avg: true
+knn_rms: true
+knn_clip: 1.0e-4
+num_init_steps: 4096          # finetuning: transitions after the seed frames that w is fitted on

@@ -1,0 +1,158 @@
+"""APT's reward against a brute-force kNN over the batch, for both representations."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+
+from selfref.agents.apt import APT
+from selfref.agents.ddpg import DDPG
+from selfref.errors import ConfigError
+from selfref.replay import Batch
+
+OBS, ACT, B, H, REP, K = 5, 3, 40, 32, 16, 4
+EPS = 1e-4  # RunningMeanStd's prior count
+
+
+def batch(seed: int = 0) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randn(B, OBS, generator=g),
+        action=torch.rand(B, ACT, generator=g) * 2 - 1,
+        reward=torch.rand(B, 1, generator=g),
+        discount=torch.full((B, 1), 0.99**3),
+        next_obs=torch.randn(B, OBS, generator=g),
+    )
+
+
+def flat(module: torch.nn.Module) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in module.parameters()])
+
+
+def phi(apt: APT, x: torch.Tensor) -> torch.Tensor:
+    """tanh(LayerNorm(W x + b)) written out (LayerNorm: biased variance, ε 1e-5, affine)."""
+    lin, ln = apt.trunk[0], apt.trunk[1]
+    with torch.no_grad():
+        h = x @ lin.weight.T + lin.bias
+        h = (h - h.mean(1, keepdim=True)) / torch.sqrt(
+            h.var(1, unbiased=False, keepdim=True) + 1e-5
+        )
+        return torch.tanh(h * ln.weight + ln.bias)
+
+
+def brute_entropy(reps: list[torch.Tensor], k: int) -> list[torch.Tensor]:
+    """Per batch: for each row its k nearest rows of the same batch (itself included), each
+    distance divided by the running mean of every distance so far (sum / (ε + count)), then
+    log(1 + their mean)."""
+    seen_sum, seen_n, out = 0.0, 0, []
+    for rep in reps:
+        rows = rep.double().tolist()
+        knn = [sorted(math.dist(a, b) for b in rows)[:k] for a in rows]
+        seen_sum += sum(sum(r) for r in knn)
+        seen_n += len(rows) * k
+        mean = seen_sum / (EPS + seen_n)
+        out.append(
+            torch.tensor(
+                [[math.log(1 + sum(d / mean for d in r) / k)] for r in knn], dtype=torch.float64
+            )
+        )
+    return out
+
+
+def test_icm_reward_is_knn_entropy_of_the_learned_next_state_representation():
+    torch.manual_seed(0)
+    apt = APT(OBS, ACT, hidden_dim=H, rep_dim=REP, knn_k=K)
+    batches = [batch(s) for s in range(3)]
+    got, reps = [], []
+    for b in batches:
+        reps.append(phi(apt, b.next_obs))  # the reward uses the pre-update φ
+        reward, metrics = apt.update_and_reward(b, step=0)
+        assert reward.shape == (B, 1) and torch.isfinite(reward).all()
+        assert not reward.requires_grad
+        got.append(reward)
+    for g, want in zip(got, brute_entropy(reps, K), strict=True):
+        torch.testing.assert_close(g.double(), want, atol=2e-4, rtol=1e-5)
+    assert metrics["intr/apt_knn_mean"] == pytest.approx(apt.knn_rms.mean.item())
+
+
+def test_state_reward_is_knn_entropy_of_the_raw_next_state():
+    apt = APT(OBS, ACT, hidden_dim=H, representation="state", knn_k=K)
+    assert list(apt.parameters()) == [] and apt.optimizers() == {}
+    batches = [batch(s) for s in range(3)]
+    got = [apt.update_and_reward(b, 0)[0] for b in batches]
+    for g, want in zip(got, brute_entropy([b.next_obs for b in batches], K), strict=True):
+        torch.testing.assert_close(g.double(), want, atol=2e-4, rtol=1e-5)
+
+
+def test_icm_loss_trains_the_representation_and_both_models():
+    torch.manual_seed(0)
+    apt = APT(OBS, ACT, hidden_dim=H, rep_dim=REP, lr=1e-3)
+    b = batch()
+    rep, next_rep = phi(apt, b.obs), phi(apt, b.next_obs)
+    with torch.no_grad():
+        f = apt.forward_net(torch.cat([rep, b.action], 1))
+        g = apt.inverse_net(torch.cat([rep, next_rep], 1))
+    fwd = ((f - next_rep) ** 2).sum(1).sqrt().mean()
+    inv = ((g - b.action) ** 2).sum(1).sqrt().mean()
+    parts = {n: flat(getattr(apt, n)) for n in ("trunk", "forward_net", "inverse_net")}
+    metrics = apt.update(b, 0)
+    assert metrics["intr/apt_loss"] == pytest.approx((fwd + inv).item(), rel=1e-5)
+    assert metrics["intr/apt_forward_error"] == pytest.approx(fwd.item(), rel=1e-5)
+    assert all(not torch.equal(v, flat(getattr(apt, n))) for n, v in parts.items())
+    losses = [apt.update(b, 0)["intr/apt_loss"] for _ in range(50)]
+    assert losses[-1] < losses[0]
+
+
+def test_backbone_update_keeps_apt_and_critic_apart():
+    torch.manual_seed(0)
+    apt = APT(OBS, ACT, hidden_dim=H, rep_dim=REP)
+    ag = DDPG(OBS, ACT, torch.device("cpu"), method=apt, hidden_dim=H)
+    assert not set(map(id, ag.critic.parameters())) & set(map(id, apt.parameters()))
+    apt0 = flat(apt)
+    metrics = ag.update(batch(), step=10, reward_free=True)
+    assert "intr/apt_loss" in metrics and metrics["train/intr_reward"] > 0
+    assert not torch.equal(apt0, flat(apt))
+    grads = [p.grad.clone() for p in apt.parameters()]
+    ag.update_critic(batch(1), apt.compute_reward(batch(1)), None, 10)
+    assert all(torch.equal(g, p.grad) for g, p in zip(grads, apt.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("representation", ["icm", "state"])
+def test_full_state_dict_round_trip_includes_running_mean_and_optimizer(representation: str):
+    torch.manual_seed(0)
+    kw = dict(hidden_dim=H, rep_dim=REP, representation=representation)
+    a = APT(OBS, ACT, **kw)
+    for s in range(3):
+        a.update(batch(s), 0)
+    b = APT(OBS, ACT, **kw)
+    b.load_full_state_dict(copy.deepcopy(a.full_state_dict()))
+    assert b.knn_rms.count.item() == pytest.approx(EPS + 3 * B * 12)
+    ra, ma = a.update_and_reward(batch(7), 0)
+    rb, mb = b.update_and_reward(batch(7), 0)
+    assert ma == mb
+    torch.testing.assert_close(ra, rb)
+
+
+def test_options_kth_neighbour_without_running_mean_and_bad_representation():
+    apt = APT(OBS, ACT, representation="state", knn_k=K, knn_avg=False, knn_rms=False)
+    b = batch()
+    kth = torch.tensor(
+        [[sorted(math.dist(x, y) for y in b.next_obs.tolist())[K - 1]] for x in b.next_obs.tolist()]
+    )
+    torch.testing.assert_close(
+        apt.compute_reward(b).double(), torch.log1p(kth).double(), atol=2e-4, rtol=1e-5
+    )
+    assert "intr/apt_knn_mean" not in apt.update(b, 0)
+    with pytest.raises(ConfigError, match="representation"):
+        APT(OBS, ACT, representation="pixels")
+
+
+def test_works_at_urlb_hidden_size():
+    apt = APT(24, 6, hidden_dim=1024)
+    g = torch.Generator().manual_seed(0)
+    b = Batch(*(torch.randn(16, d, generator=g) for d in (24, 6, 1, 1, 24)))
+    reward, _ = apt.update_and_reward(b, 0)
+    assert reward.shape == (16, 1) and torch.isfinite(reward).all()
