@@ -342,7 +342,9 @@ class Workspace:
             result = self._finish()
         finally:
             self.logger.close()
-        if not self.cfg.keep_checkpoint:
+        if self.cfg.keep_checkpoint:
+            self.save_checkpoint()  # the final state, replay included (e.g. for visitation plots)
+        else:
             ckpt.unlink(missing_ok=True)  # the replay makes it large; the result marks completion
         return result
 
