@@ -1,4 +1,4 @@
-"""Training speed of `selfref pretrain agent=rnd` at the paper's settings, with its floor.
+"""Training speed of `selfref pretrain` (RND by default) at the paper's settings, with its floor.
 
 For each domain, one real pretraining run (4000 seed frames, then `--episodes` episodes of
 updates) is timed from the inside: the loop logs, per episode, the mean time of an env step, an
@@ -9,6 +9,8 @@ above 1 is acting, buffer, logging and loop overhead. All figures come from the 
 
     python benchmarks/train_speed.py                       # walker and quadruped, ~4 min
     python benchmarks/train_speed.py --domains walker --episodes 3 --matmul-precision medium
+    python benchmarks/train_speed.py --domains walker --episodes 3 \
+        --agents icm disagreement rnd apt proto diayn smm aps cic moss   # all ten, ~9 min
 
 URLB's own code pretrains RND on walker at ~29 FPS on the 2-core reference machine
 (DEVELOPERS.md); the table reports our FPS against that figure.
@@ -34,7 +36,7 @@ from selfref.train.workspace import Workspace
 URLB_WALKER_RND_FPS = 29.0
 
 
-def loop_timings(domain: str, episodes: int, overrides: list[str]) -> dict:
+def loop_timings(agent: str, domain: str, episodes: int, overrides: list[str]) -> dict:
     with (
         tempfile.TemporaryDirectory() as tmp,
         initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"),
@@ -43,7 +45,7 @@ def loop_timings(domain: str, episodes: int, overrides: list[str]) -> dict:
         cfg = compose(
             config_name="pretrain",
             overrides=[
-                "agent=rnd",
+                f"agent={agent}",
                 f"domain={domain}",
                 f"num_seed_frames={seed_frames}",
                 f"num_train_frames={seed_frames + episodes * 1000}",
@@ -74,6 +76,7 @@ def loop_timings(domain: str, episodes: int, overrides: list[str]) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", nargs="+", default=["rnd"], help="e.g. all ten methods")
     parser.add_argument("--domains", nargs="+", default=["walker", "quadruped"])
     parser.add_argument("--episodes", type=int, default=5, help="timed episodes after seeding")
     parser.add_argument("--matmul-precision", default="highest")
@@ -81,12 +84,15 @@ def main() -> None:
     args = parser.parse_args()
 
     rows = []
-    for domain in args.domains:
-        m = loop_timings(domain, args.episodes, [f"matmul_precision={args.matmul_precision}"])
+    for agent, domain in ((a, d) for a in args.agents for d in args.domains):
+        m = loop_timings(
+            agent, domain, args.episodes, [f"matmul_precision={args.matmul_precision}"]
+        )
         floor = m["env_step_ms"] + m["update_ms"] / m["update_every"]
         frame = 1e3 / m["fps"]
         rows.append(
             {
+                "agent": agent,
                 "domain": domain,
                 "fps": m["fps"],
                 "env_step_ms": m["env_step_ms"],
@@ -99,7 +105,7 @@ def main() -> None:
                 "x_urlb_fps": m["fps"] / URLB_WALKER_RND_FPS,
             }
         )
-        print(f"{domain}: {rows[-1]}", flush=True)
+        print(f"{agent} {domain}: {rows[-1]}", flush=True)
 
     table = pd.DataFrame(rows)
     print()
