@@ -26,6 +26,15 @@ OmegaConf.register_new_resolver(
     "pt_frames", lambda agent, ts: 0 if agent == "ddpg" else ts, replace=True
 )
 
+
+def _run_name(agent: str, enabled: bool, mode: str) -> str:
+    from selfref.sr import SRConfig
+
+    return agent + SRConfig(enabled=bool(enabled), mode=mode).tag
+
+
+OmegaConf.register_new_resolver("run_name", _run_name, replace=True)
+
 USAGE = """usage: selfref <command> [key=value ...]
 
 commands:

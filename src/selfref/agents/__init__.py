@@ -19,6 +19,7 @@ from selfref.agents.proto import ProtoRL
 from selfref.agents.rnd import RND
 from selfref.agents.smm import SMM
 from selfref.errors import ConfigError
+from selfref.sr import SelfReference, SRConfig
 
 #: In the paper's order: knowledge-based, data-based, competence-based.
 _ORDER: tuple[type[URLMethod], ...] = (
@@ -52,12 +53,21 @@ def make_agent(
     ddpg: dict[str, Any],
     method_kwargs: dict[str, Any],
     num_expl_steps: int,
+    sr_cfg: SRConfig | None = None,
+    sr_archive: int = 0,
+    seed: int = 0,
 ) -> DDPG:
-    """DDPG with the named method plugged in. `method_kwargs` are the agent yaml's own keys."""
+    """DDPG with the named method plugged in, and Self-Reference when `sr_cfg.enabled`
+    (`sr_archive`: how many past states its memory keeps addressable). `method_kwargs` are the
+    agent yaml's own keys."""
     check_agent(name)
     method = None
     if name != "ddpg":
         method = METHODS[name](obs_dim, action_dim, hidden_dim=ddpg["hidden_dim"], **method_kwargs)
+    sr = None
+    if sr_cfg is not None and sr_cfg.enabled:
+        skill_dim = method.skill_dim if method is not None else 0
+        sr = SelfReference(sr_cfg, obs_dim, skill_dim, device, max(sr_archive, sr_cfg.window), seed)
     return DDPG(
         obs_dim,
         action_dim,
@@ -69,6 +79,7 @@ def make_agent(
         stddev_schedule=ddpg["stddev_schedule"],
         stddev_clip=ddpg["stddev_clip"],
         num_expl_steps=num_expl_steps,
+        sr=sr,
     )
 
 

@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from selfref.agents.base import URLMethod
 from selfref.errors import ConfigError
 from selfref.replay import Batch
+from selfref.sr import Aggregator, SelfReference
 from selfref.utils import make_adam, schedule, soft_update, weight_init
 
 
@@ -39,10 +40,19 @@ def noisy_action(mu: Tensor, std: float, clip: float | None) -> Tensor:
 
 
 class Actor(nn.Module):
-    """trunk (Linear-LayerNorm-Tanh) on [obs, skill] → policy MLP on [feature, ref] → tanh mean."""
+    """trunk (Linear-LayerNorm-Tanh) on [obs, skill] → policy MLP on [feature, u] → tanh mean.
+
+    With Self-Reference, u is the reference vector: computed by the actor's own `aggregator` from
+    the retrieved states, or given directly (the `noise` ablation) when there is no aggregator."""
 
     def __init__(
-        self, obs_dim: int, action_dim: int, hidden_dim: int, skill_dim: int = 0, ref_dim: int = 0
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden_dim: int,
+        skill_dim: int = 0,
+        ref_dim: int = 0,
+        aggregator: Aggregator | None = None,
     ) -> None:
         super().__init__()
         self.trunk = nn.Sequential(
@@ -56,12 +66,15 @@ class Actor(nn.Module):
             nn.Linear(hidden_dim, action_dim),
         )
         self.apply(weight_init)
+        self.aggregator = aggregator  # after weight_init: it keeps its own initialisation
 
     def forward(
-        self, obs: Tensor, skill: Tensor | None = None, ref: Tensor | None = None
+        self, obs: Tensor, skill: Tensor | None = None, refs: Tensor | None = None
     ) -> Tensor:
-        feature = self.trunk(_cat(obs, skill))
-        return torch.tanh(self.policy(_cat(feature, ref)))
+        x = _cat(obs, skill)
+        feature = self.trunk(x)
+        u = self.aggregator(x, refs) if self.aggregator is not None and refs is not None else refs
+        return torch.tanh(self.policy(_cat(feature, u)))
 
 
 class TwinHeads(nn.Module):
@@ -92,10 +105,18 @@ class TwinHeads(nn.Module):
 
 
 class Critic(nn.Module):
-    """trunk (Linear-LayerNorm-Tanh) on [obs, skill, action] → twin Q heads on [feature, ref]."""
+    """trunk (Linear-LayerNorm-Tanh) on [obs, skill, action] → twin Q heads on [feature, u].
+
+    The critic's aggregator attends from [obs, skill], so its u does not depend on the action."""
 
     def __init__(
-        self, obs_dim: int, action_dim: int, hidden_dim: int, skill_dim: int = 0, ref_dim: int = 0
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden_dim: int,
+        skill_dim: int = 0,
+        ref_dim: int = 0,
+        aggregator: Aggregator | None = None,
     ) -> None:
         super().__init__()
         self.trunk = nn.Sequential(
@@ -105,13 +126,27 @@ class Critic(nn.Module):
         )
         self.trunk.apply(weight_init)
         self.heads = TwinHeads(hidden_dim + ref_dim, hidden_dim)
+        self.aggregator = aggregator
+
+    def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
+        if self.aggregator is None or refs is None:
+            return refs
+        return self.aggregator(_cat(obs, skill), refs)
 
     def forward(
-        self, obs: Tensor, action: Tensor, skill: Tensor | None = None, ref: Tensor | None = None
+        self,
+        obs: Tensor,
+        action: Tensor,
+        skill: Tensor | None = None,
+        refs: Tensor | None = None,
+        u: Tensor | None = None,
     ) -> Tensor:
-        """Returns both Q estimates stacked: (2, B, 1)."""
+        """Returns both Q estimates stacked: (2, B, 1). `u`, when given, is a reference vector
+        computed already by `reference` (it is the same for every action)."""
         feature = self.trunk(_cat(obs, skill, action))
-        return self.heads(_cat(feature, ref))
+        if u is None:
+            u = self.reference(obs, skill, refs)
+        return self.heads(_cat(feature, u))
 
 
 class DDPG:
@@ -134,8 +169,11 @@ class DDPG:
         stddev_schedule: float | str = 0.2,
         stddev_clip: float = 0.3,
         num_expl_steps: int = 0,
+        sr: SelfReference | None = None,
     ) -> None:
         self.obs_dim, self.action_dim, self.hidden_dim = obs_dim, action_dim, hidden_dim
+        self.sr = sr
+        self.critic_aggregator_frozen = False
         self.device = device
         self.method = method.to(device) if method is not None else None
         self.skill_dim = method.skill_dim if method is not None else 0
@@ -145,11 +183,30 @@ class DDPG:
         self.num_expl_steps = num_expl_steps
         self.lr = lr
 
-        self.actor = Actor(obs_dim, action_dim, hidden_dim, self.skill_dim).to(device)
-        self.critic = Critic(obs_dim, action_dim, hidden_dim, self.skill_dim).to(device)
+        ref_dim = sr.cfg.ref_dim if sr is not None else 0
+        self.actor = Actor(
+            obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._aggregator()
+        ).to(device)
+        self.critic = Critic(
+            obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._aggregator()
+        ).to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_opt = make_adam(self.actor.parameters(), lr)
         self.critic_opt = make_adam(self.critic.parameters(), lr)
+
+    def _aggregator(self) -> Aggregator | None:
+        if self.sr is None or not self.sr.uses_ids:
+            return None  # no SR, or the `noise` ablation (u ~ N(0, 1) needs no aggregator)
+        c = self.sr.cfg
+        return Aggregator(
+            self.obs_dim + self.skill_dim,
+            self.obs_dim,
+            c.D,
+            c.ref_dim,
+            c.heads,
+            c.encoder,
+            c.out_proj,
+        )
 
     @property
     def name(self) -> str:
@@ -157,17 +214,27 @@ class DDPG:
 
     # ----------------------------------------------------------------------------------- acting
     def act(
-        self, obs: np.ndarray, meta: dict[str, np.ndarray], step: int, eval_mode: bool
+        self,
+        obs: np.ndarray,
+        meta: dict[str, np.ndarray],
+        step: int,
+        eval_mode: bool,
+        sr_keys: np.ndarray | None = None,
     ) -> np.ndarray:
         """Uniform random during the first `num_expl_steps` (unless the method is searching
-        skills by return in finetuning), then mean (+ noise unless eval)."""
+        skills by return in finetuning), then mean (+ noise unless eval). With SR, `sr_keys`
+        are the key ids retrieved for `obs`."""
         searching = self.method is not None and self.method.finetuning and self.method.searching
         if not eval_mode and step < self.num_expl_steps and not searching:
             return np.random.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
         with torch.inference_mode():
             obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
             skill = self._skill_tensor(meta)
-            mu = self.actor(obs_t, skill)
+            refs = None
+            if self.sr is not None:
+                keys = None if sr_keys is None else torch.as_tensor(sr_keys)[None]
+                refs = self.sr.references(keys, 1)
+            mu = self.actor(obs_t, skill, refs)
             action = mu if eval_mode else noisy_action(mu, self.stddev(step), None)
         return action[0].cpu().numpy()
 
@@ -193,20 +260,45 @@ class DDPG:
         else:
             metrics["train/extr_reward"] = reward.mean().item()
         skill = batch.extras.get("skill")
-        metrics.update(self.update_critic(batch, reward, skill, step))
-        metrics.update(self.update_actor(batch.obs, skill, step))
+        refs, next_refs = self.references(batch)
+        metrics.update(self.update_critic(batch, reward, skill, step, refs, next_refs))
+        metrics.update(self.update_actor(batch.obs, skill, step, refs))
         soft_update(self.critic_target, self.critic, self.critic_target_tau)
         return metrics
 
+    def references(self, batch: Batch) -> tuple[Tensor | None, Tensor | None]:
+        """The retrieved states for `obs` and for the n-step next state: gathered from the key
+        ids stored at act time, or searched again (`sr.requery`)."""
+        if self.sr is None:
+            return None, None
+        b = batch.obs.shape[0]
+        keys: Tensor | None
+        next_keys: Tensor | None
+        if self.sr.cfg.requery and self.sr.uses_ids:
+            keys = self.sr.requery(batch.obs, batch.extras.get("skill"))
+            next_keys = self.sr.requery(batch.next_obs, batch.next_extras.get("skill"))
+        else:
+            keys, next_keys = batch.extras.get("sr_keys"), batch.next_extras.get("sr_keys")
+        return self.sr.references(keys, b), self.sr.references(next_keys, b)
+
     def update_critic(
-        self, batch: Batch, reward: Tensor, skill: Tensor | None, step: int
+        self,
+        batch: Batch,
+        reward: Tensor,
+        skill: Tensor | None,
+        step: int,
+        refs: Tensor | None = None,
+        next_refs: Tensor | None = None,
     ) -> dict[str, float]:
         std = self.stddev(step)
-        with torch.no_grad():
-            next_action = noisy_action(self.actor(batch.next_obs, skill), std, self.stddev_clip)
-            target_q = self.critic_target(batch.next_obs, next_action, skill).min(dim=0).values
+        with torch.no_grad():  # the next state is valued under the transition's skill (URLB)
+            next_mu = self.actor(batch.next_obs, skill, next_refs)
+            next_action = noisy_action(next_mu, std, self.stddev_clip)
+            target_q = (
+                self.critic_target(batch.next_obs, next_action, skill, next_refs).min(dim=0).values
+            )
             target = reward + batch.discount * target_q
-        q = self.critic(batch.obs, batch.action, skill)
+        q = self.critic(batch.obs, batch.action, skill, refs)
         loss = F.mse_loss(q, target.unsqueeze(0).expand_as(q)) * q.shape[0]  # sum of the two
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -217,9 +309,13 @@ class DDPG:
             "train/critic_target_q": target_q.mean().item(),
         }
 
-    def update_actor(self, obs: Tensor, skill: Tensor | None, step: int) -> dict[str, float]:
-        action = noisy_action(self.actor(obs, skill), self.stddev(step), self.stddev_clip)
-        q = self.critic(obs, action, skill).min(dim=0).values
+    def update_actor(
+        self, obs: Tensor, skill: Tensor | None, step: int, refs: Tensor | None = None
+    ) -> dict[str, float]:
+        action = noisy_action(self.actor(obs, skill, refs), self.stddev(step), self.stddev_clip)
+        with torch.no_grad():  # the critic's u is action-free: no gradient reaches the actor
+            u = self.critic.reference(obs, skill, refs)
+        q = self.critic(obs, action, skill, u=u).min(dim=0).values
         loss = -q.mean()
         # Gradients for the actor only: autograd skips the critic's weight gradients entirely.
         params = list(self.actor.parameters())
@@ -240,16 +336,22 @@ class DDPG:
         }
         if self.method is not None:
             state["method"] = self.method.full_state_dict()
+        if self.sr is not None:
+            state["sr"] = self.sr.state_dict()
+            state["critic_aggregator_frozen"] = self.critic_aggregator_frozen
         return state
 
     def snapshot_state_dict(self) -> dict[str, Any]:
-        """Networks only (what finetuning needs), without optimiser moments."""
+        """Networks only (what finetuning needs), without optimiser moments; with SR also the
+        query policy and the retrievable reference memory."""
         state: dict[str, Any] = {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
         }
         if self.method is not None:
             state["method"] = self.method.full_state_dict()
+        if self.sr is not None:
+            state["sr"] = self.sr.snapshot_state_dict()
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -260,15 +362,37 @@ class DDPG:
         self.critic_opt.load_state_dict(state["critic_opt"])
         if self.method is not None and "method" in state:
             self.method.load_full_state_dict(state["method"])
+        if self.sr is not None:
+            self.sr.load_state_dict(state["sr"])
+            if state.get("critic_aggregator_frozen"):
+                self._freeze_critic_aggregator()
 
     def init_from_pretrained(self, state: dict[str, Any]) -> None:
         """The URLB protocol: copy the actor (and its encoder: identity for states) and the
-        critic's trunk; the Q heads, the target critic's heads and the optimisers start fresh."""
+        critic's trunk; the Q heads, the target critic's heads and the optimisers start fresh.
+        With SR the critic's aggregator comes along too (it is frozen for finetuning), and so do
+        the query policy and the reference memory."""
         self.actor.load_state_dict(state["actor"])
-        trunk = {
-            k[len("trunk.") :]: v for k, v in state["critic"].items() if k.startswith("trunk.")
-        }
-        self.critic.trunk.load_state_dict(trunk)
+        keep = ("trunk.", "aggregator.")
+        part = {k: v for k, v in state["critic"].items() if k.startswith(keep)}
+        missing = [k for k in self.critic.state_dict() if k.startswith(keep) and k not in part]
+        if missing:
+            raise RuntimeError(f"the snapshot's critic lacks {', '.join(missing[:3])}")
+        self.critic.load_state_dict(part, strict=False)
         self.critic_target.load_state_dict(self.critic.state_dict())
         if self.method is not None and "method" in state:
             self.method.load_full_state_dict(state["method"])
+        if self.sr is not None:
+            if "sr" not in state:
+                raise RuntimeError("the snapshot was pretrained without Self-Reference")
+            self.sr.load_snapshot(state["sr"])
+        if self.sr is not None and self.sr.cfg.freeze_critic_aggregator:
+            self._freeze_critic_aggregator()
+
+    def _freeze_critic_aggregator(self) -> None:
+        """Finetuning from a snapshot freezes the critic's pretrained aggregator (paper,
+        appendix); the actor's keeps learning."""
+        for net in (self.critic, self.critic_target):
+            if net.aggregator is not None:
+                net.aggregator.requires_grad_(False)
+        self.critic_aggregator_frozen = True

@@ -3,6 +3,7 @@
 defaults:
   - common
   - agent: rnd
+  - sr: "off"
   - override hydra/job_logging: stdout
   - _self_
 
@@ -10,14 +11,14 @@ phase: pretrain
 domain: walker
 num_train_frames: 2000010
 snapshots: [100000, 500000, 1000000, 2000000]
-run_dir: ${root_dir}/pretrain/${domain}/${agent.name}/seed${seed}
+run_dir: ${root_dir}/pretrain/${domain}/${run_name:${agent.name},${sr.enabled},${sr.mode}}/seed${seed}
 
 hydra:
   run:
     dir: ${run_dir}
   sweep:
     dir: ${root_dir}
-    subdir: pretrain/${domain}/${agent.name}/seed${seed}
+    subdir: pretrain/${domain}/${run_name:${agent.name},${sr.enabled},${sr.mode}}/seed${seed}
   job:
     name: pretrain
     chdir: false

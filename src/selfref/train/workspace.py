@@ -23,7 +23,9 @@ from omegaconf import DictConfig, OmegaConf
 from selfref import envs
 from selfref.agents import DDPG, check_agent, make_agent
 from selfref.errors import ConfigError
-from selfref.replay import ReplayBuffer
+from selfref.replay import Batch, ReplayBuffer
+from selfref.sr import SRConfig
+from selfref.sr.module import ppo_iterations
 from selfref.train.logger import Logger
 from selfref.utils import atomic_torch_save, atomic_write_text, pick_device, set_seed
 
@@ -43,8 +45,15 @@ def snapshot_path(
     )
 
 
-def load_snapshot(path: Path, agent: str, domain: str, hidden_dim: int) -> dict[str, Any]:
-    """Load and check that a snapshot fits the finetuning run (agent, domain, network size)."""
+#: SR settings a snapshot's networks and memory depend on: finetuning must use the same.
+SR_ARCH_KEYS = ("mode", "k", "D", "ref_dim", "heads", "encoder", "out_proj")
+
+
+def load_snapshot(
+    path: Path, agent: str, domain: str, hidden_dim: int, sr: SRConfig | None = None
+) -> dict[str, Any]:
+    """Load and check that a snapshot fits the finetuning run (agent, domain, network size, and
+    the Self-Reference architecture)."""
     if not path.is_file():
         available = (
             sorted(int(p.stem.split("_")[-1]) for p in path.parent.glob("snapshot_*.pt"))
@@ -70,6 +79,20 @@ def load_snapshot(path: Path, agent: str, domain: str, hidden_dim: int) -> dict[
                 f"snapshot {path} was pretrained with {key}={snap[key]}, not {key}={want}; "
                 f"finetune with {key}={snap[key]} or choose another snapshot"
             )
+    saved = snap.get("sr") or None
+    want_sr = sr is not None and sr.enabled
+    if want_sr != bool(saved):
+        raise ConfigError(
+            f"snapshot {path} was pretrained with sr={'on' if saved else 'off'}; "
+            f"finetune with sr={'on' if saved else 'off'} or choose another snapshot"
+        )
+    if saved and sr is not None:
+        for key in SR_ARCH_KEYS:
+            if saved[key] != getattr(sr, key):
+                raise ConfigError(
+                    f"snapshot {path} was pretrained with sr.{key}={saved[key]}, not "
+                    f"sr.{key}={getattr(sr, key)}; finetune with sr.{key}={saved[key]}"
+                )
     return snap
 
 
@@ -122,6 +145,9 @@ class Workspace:
             self.domain = envs.domain_of(self.task)
         self.action_repeat: int = cfg.action_repeat
         _check_positive(cfg)
+        self.sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
+        #: The name runs and snapshots are filed under: the agent, plus SR and its mode.
+        self.run_name = self.agent_name + self.sr_cfg.tag
         if cfg.matmul_precision not in ("highest", "high", "medium"):
             raise ConfigError(
                 f"unknown matmul_precision {cfg.matmul_precision!r}; "
@@ -137,18 +163,18 @@ class Workspace:
                 else snapshot_path(
                     cfg.pretrain_dir,
                     self.domain,
-                    self.agent_name,
+                    self.run_name,
                     cfg.snapshot_seed,
                     cfg.snapshot_ts,
                 )
             )
             self.snapshot = load_snapshot(
-                self.snapshot_file, self.agent_name, self.domain, cfg.ddpg.hidden_dim
+                self.snapshot_file, self.agent_name, self.domain, cfg.ddpg.hidden_dim, self.sr_cfg
             )
             self.pretrain_frames = int(self.snapshot["frames"])
         self.tag = (
             f"[{self.phase} {self.task if not self.pretrain else self.domain} "
-            f"{self.agent_name} s{cfg.seed}]"
+            f"{self.run_name} s{cfg.seed}]"
         )
 
     # ------------------------------------------------------------------------------- set-up
@@ -171,7 +197,21 @@ class Workspace:
             dict(cfg.ddpg),
             method_kwargs,
             num_expl_steps=cfg.num_seed_frames // self.action_repeat,
+            sr_cfg=self.sr_cfg,
+            # Every state a stored key id points to must stay readable while its transition
+            # can be sampled (see selfref.sr.memory).
+            sr_archive=self.sr_cfg.window + cfg.replay.capacity + self.sr_cfg.D,
+            seed=cfg.seed,
         )
+        self.sr = self.agent.sr
+        if self.sr is not None:
+            steps = cfg.num_train_frames // self.action_repeat
+            if self.pretrain:
+                self.sr.set_reward_fn(_side_effect_free(self.agent))
+                if self.sr.query is not None:  # half of the pretraining episodes query
+                    self.sr.query.num_iterations = ppo_iterations(steps // 2, cfg.sr.ppo.num_steps)
+            else:
+                self.sr.start_finetune(ppo_iterations(steps, cfg.sr.ppo.num_steps))
         if self.snapshot is not None:
             try:
                 self.agent.init_from_pretrained(self.snapshot["state"])
@@ -184,6 +224,8 @@ class Workspace:
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
+        if self.sr is not None and self.sr.uses_ids:
+            extra_specs["sr_keys"] = ((self.sr_cfg.k,), np.int64)
         self.replay = ReplayBuffer(
             self.env.obs_dim,
             self.env.action_dim,
@@ -223,7 +265,7 @@ class Workspace:
                 "obs_dim": self.env.obs_dim,
                 "action_dim": self.env.action_dim,
                 "hidden_dim": self.agent.hidden_dim,
-                "sr": False,
+                "sr": self.sr_cfg.to_dict() if self.sr_cfg.enabled else False,
                 "state": self.agent.snapshot_state_dict(),
             },
             path,
@@ -263,7 +305,7 @@ class Workspace:
         new: dict[str, Any] = OmegaConf.to_container(self.cfg, resolve=True)  # type: ignore[assignment]
         changed = [
             k
-            for k in ("phase", "agent", "domain", "task", "seed", "ddpg")
+            for k in ("phase", "agent", "domain", "task", "seed", "ddpg", "sr")
             if old.get(k) != new.get(k)
         ]
         if changed:
@@ -292,8 +334,13 @@ class Workspace:
             time_step = self.eval_env.reset()
             total, length = 0.0, 0
             while not time_step.last():
+                keys = None
+                if self.sr is not None:  # evaluation states are not stored in the memory
+                    keys, _ = self.sr.retrieve(
+                        time_step.observation, meta.get("skill"), explore=False, store=False
+                    )
                 action = self.agent.act(
-                    time_step.observation, meta, self.counters.global_step, True
+                    time_step.observation, meta, self.counters.global_step, True, sr_keys=keys
                 )
                 time_step = self.eval_env.step(action)
                 total += time_step.reward
@@ -349,7 +396,7 @@ class Workspace:
         return result
 
     def _train(self) -> None:
-        cfg, agent, replay, c = self.cfg, self.agent, self.replay, self.counters
+        cfg, agent, replay, c, sr = self.cfg, self.agent, self.replay, self.counters, self.sr
         method = agent.method
         seed_steps = cfg.num_seed_frames // self.action_repeat
         update_every = cfg.ddpg.update_every_steps
@@ -366,6 +413,9 @@ class Workspace:
         time_step = self.env.reset()
         meta = method.init_meta() if method is not None else {}
         episode_reward, episode_step = 0.0, 0
+        if sr is not None:
+            sr.begin_episode()
+        keys: dict[str, np.ndarray] = {}  # the SR key ids retrieved for the current state
         while self.global_frame < cfg.num_train_frames:
             if evaluating and self.global_frame >= self.next_eval_frame and episode_step == 0:
                 self.evaluate()
@@ -373,11 +423,29 @@ class Workspace:
             if method is not None:
                 meta = method.update_meta(meta, c.global_step, time_step)
             t0 = clock()
-            action = agent.act(time_step.observation, meta, c.global_step, eval_mode=False)
+            if sr is not None:
+                ids, sr_metrics = sr.retrieve(time_step.observation, meta.get("skill"))
+                keys = {} if ids is None else {"sr_keys": ids}
+                self.logger.add_metrics(sr_metrics)
+            action = agent.act(
+                time_step.observation, meta, c.global_step, False, sr_keys=keys.get("sr_keys")
+            )
             t1 = clock()
             next_step = self.env.step(action)
             t2 = clock()
-            replay.add(time_step.observation, action, next_step.reward, next_step.discount, **meta)
+            replay.add(
+                time_step.observation, action, next_step.reward, next_step.discount, **meta, **keys
+            )
+            if sr is not None:
+                self.logger.add_metrics(
+                    sr.record(
+                        time_step.observation,
+                        action,
+                        next_step.observation,
+                        next_step.reward,
+                        next_step.last(),
+                    )
+                )
             episode_reward += next_step.reward
             episode_step += 1
             c.global_step += 1
@@ -397,7 +465,11 @@ class Workspace:
             self.logger.add_metrics(timings)
 
             if time_step.last():
-                replay.end_episode(time_step.observation, **meta)
+                if sr is not None:  # the final state's references (for n-step targets)
+                    ids, _ = sr.retrieve(time_step.observation, meta.get("skill"), record=False)
+                    keys = {} if ids is None else {"sr_keys": ids}
+                    self.logger.add_metrics(sr.end_episode())
+                replay.end_episode(time_step.observation, **meta, **keys)
                 if method is not None:
                     method.observe_episode(meta, episode_reward)
                 c.global_episode += 1
@@ -425,13 +497,16 @@ class Workspace:
                 time_step = self.env.reset()
                 meta = method.init_meta() if method is not None else {}
                 episode_reward, episode_step = 0.0, 0
+                if sr is not None:
+                    sr.begin_episode()
 
     def _finish(self) -> dict[str, Any]:
         frame = self.global_frame
         if self.pretrain:
             summary = {
                 "agent": self.agent_name,
-                "sr": False,
+                "sr": self.sr_cfg.enabled,
+                "sr_mode": self.sr_cfg.mode if self.sr_cfg.enabled else None,
                 "domain": self.domain,
                 "seed": int(self.cfg.seed),
                 "pretrain_frames": frame,
@@ -451,7 +526,8 @@ class Workspace:
         assert self.last_eval is not None
         result = {
             "agent": self.agent_name,
-            "sr": False,
+            "sr": self.sr_cfg.enabled,
+            "sr_mode": self.sr_cfg.mode if self.sr_cfg.enabled else None,
             "domain": self.domain,
             "task": self.task,
             "seed": int(self.cfg.seed),
@@ -466,3 +542,20 @@ class Workspace:
             f"{self.tag} done: score {result['score']:.1f}, result in {self.done_file}", flush=True
         )
         return result
+
+
+def _side_effect_free(agent: DDPG) -> Any:
+    """The method's intrinsic reward as the query module's PPO reward, without disturbing the
+    method: running statistics and queues (its buffers) are restored after the call."""
+    method = agent.method
+    assert method is not None
+
+    def reward(batch: Batch) -> torch.Tensor:
+        saved = [(b, b.clone()) for b in method.buffers()]
+        try:
+            return method.compute_reward(batch)
+        finally:
+            for buf, value in saved:
+                buf.copy_(value)
+
+    return reward

@@ -1,0 +1,288 @@
+"""The reference memory: past states the agent may retrieve, and the archive that outlives them.
+
+Every state of every finished episode gets a global id (0, 1, 2, … in the order stored). Two
+windows over those ids matter:
+
+* the **retrievable window**: the latest `window` states. Only they are searched (cosine kNN over
+  L2-normalised states), and only finished episodes are ever in it, because episodes are appended
+  when they end: the current episode can never be retrieved.
+* the **archive**: the latest `archive` ≥ `window` states, kept so that the key ids stored with a
+  replay transition stay readable for as long as that transition can be sampled. A transition
+  stored at time t points into the window at t; it is overwritten after `replay capacity` more
+  rows, and the memory grows exactly as fast as the replay (both hold every state of every
+  episode), so `archive = window + replay capacity` is enough.
+
+A key id expands to a trajectory of D ids: the key and the D − 1 states after it in its episode,
+or, when the key is closer than D steps to its episode's end, that episode's last D states (an
+episode shorter than D repeats its last state). Id −1 means "no key" (fewer than k states stored
+yet) and reads as an all-zero state.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from selfref.errors import ConfigError
+
+BACKENDS = ("auto", "faiss", "torch")
+
+
+def normalise(x: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit L2 norm (zero rows stay zero), so inner product = cosine."""
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    norm = np.linalg.norm(x, axis=-1, keepdims=True)
+    return x / np.maximum(norm, 1e-12)
+
+
+class SearchBackend(Protocol):
+    """Exact inner-product top-k over the window's normalised keys, kept oldest first."""
+
+    def append(self, keys: np.ndarray, evict: int) -> None: ...
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def reset(self) -> None: ...
+
+
+class FaissBackend:
+    """`faiss.IndexFlatIP` (or `GpuIndexFlatIP` when CUDA and faiss-gpu are present). Eviction
+    removes the oldest rows in place, so an index position maps to `oldest id + position`."""
+
+    def __init__(self, dim: int, use_gpu: bool) -> None:
+        import faiss
+
+        self.faiss = faiss
+        self.dim = dim
+        self.gpu = use_gpu and hasattr(faiss, "StandardGpuResources")
+        self._keys = np.zeros((0, dim), np.float32)  # a host copy: GPU indexes cannot remove
+        self.reset()
+
+    index: Any
+
+    def reset(self) -> None:
+        if self.gpu:
+            self._res = self.faiss.StandardGpuResources()
+            self.index = self.faiss.GpuIndexFlatIP(self._res, self.dim)
+        else:
+            self.index = self.faiss.IndexFlatIP(self.dim)
+        self._keys = np.zeros((0, self.dim), np.float32)
+
+    def append(self, keys: np.ndarray, evict: int) -> None:
+        if self.gpu:  # rebuild from the host copy: cheap next to an episode of env steps
+            self._keys = np.concatenate([self._keys[evict:], keys])
+            self.index.reset()
+            self.index.add(self._keys)
+            return
+        if evict:
+            self.index.remove_ids(self.faiss.IDSelectorRange(0, evict))
+        self.index.add(keys)
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.index.search(np.ascontiguousarray(queries, np.float32), k)
+
+
+class TorchBackend:
+    """Matmul + `torch.topk` on `device`; on this project's 2-core CPU it answers one query over
+    100k keys ~2× faster than Faiss's flat scan (BLAS gemv vs one thread; see docs/sr.md)."""
+
+    def __init__(self, dim: int, device: torch.device) -> None:
+        self.dim, self.device = dim, device
+        self.reset()
+
+    def reset(self) -> None:
+        self.keys = torch.zeros((0, self.dim), device=self.device)
+
+    def append(self, keys: np.ndarray, evict: int) -> None:
+        new = torch.as_tensor(keys, device=self.device)
+        self.keys = torch.cat([self.keys[evict:], new])
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        q = torch.as_tensor(np.ascontiguousarray(queries, np.float32), device=self.device)
+        n = self.keys.shape[0]
+        if n == 0:
+            return np.full((len(q), k), -np.inf, np.float32), np.full((len(q), k), -1, np.int64)
+        scores, pos = torch.topk(q @ self.keys.T, min(k, n), dim=1)
+        if k > n:  # pad like Faiss: label −1
+            pad = k - n
+            scores = torch.cat([scores, scores.new_full((len(q), pad), -torch.inf)], dim=1)
+            pos = torch.cat([pos, pos.new_full((len(q), pad), -1)], dim=1)
+        return scores.cpu().numpy(), pos.cpu().numpy()
+
+
+def make_backend(name: str, dim: int, device: torch.device) -> SearchBackend:
+    if name not in BACKENDS:
+        raise ConfigError(f"unknown sr.backend {name!r}; valid choices: {', '.join(BACKENDS)}")
+    if name == "auto":
+        # Faiss on GPUs (its GpuIndexFlatIP), torch's BLAS matmul on CPUs (measured faster for
+        # the one query per env step SR makes; both are exact).
+        gpu_faiss = False
+        if device.type == "cuda":
+            try:
+                import faiss
+
+                gpu_faiss = hasattr(faiss, "StandardGpuResources")
+            except ImportError:
+                pass
+        name = "faiss" if gpu_faiss else "torch"
+    if name == "faiss":
+        try:
+            return FaissBackend(dim, use_gpu=device.type == "cuda")
+        except ImportError:
+            raise ConfigError(
+                "sr.backend=faiss needs the faiss-cpu (or faiss-gpu) package; "
+                "install it or use sr.backend=torch"
+            ) from None
+    return TorchBackend(dim, device)
+
+
+class ReferenceMemory:
+    """States of finished episodes: searchable window + id-addressable archive (see module doc)."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        window: int = 100_000,
+        archive: int | None = None,
+        traj_len: int = 5,
+        backend: str = "auto",
+        device: torch.device | str = "cpu",
+    ) -> None:
+        archive = window if archive is None else archive
+        if archive < window:
+            raise ValueError(f"archive {archive} is smaller than the window {window}")
+        self.obs_dim, self.window, self.capacity, self.traj_len = obs_dim, window, archive, traj_len
+        self.device = torch.device(device)
+        self.backend_name = backend
+        self.backend = make_backend(backend, obs_dim, self.device)
+        # Row `capacity` is the all-zero sentinel that id −1 reads.
+        self.states = np.zeros((archive + 1, obs_dim), np.float32)
+        self.traj_start = np.zeros(archive + 1, np.int64)  # per key: its trajectory's first id
+        self.episode_last = np.zeros(archive + 1, np.int64)  # per state: its episode's last id
+        self.traj_start[archive] = self.episode_last[archive] = -1
+        self.total = 0  # states ever stored = the next global id
+        self.searchable = 0  # states in the search index (= min(total, window))
+        self._sync_device()
+
+    def _sync_device(self) -> None:
+        """Torch views of the archive for gathering inside updates (shared memory on CPU)."""
+        if self.device.type == "cpu":
+            self.states_t = torch.from_numpy(self.states)
+        else:
+            self.states_t = torch.as_tensor(self.states, device=self.device)
+
+    def __len__(self) -> int:
+        return self.searchable
+
+    @property
+    def oldest_searchable(self) -> int:
+        return self.total - self.searchable
+
+    # -------------------------------------------------------------------------------- writing
+    def add_episode(self, states: np.ndarray) -> None:
+        """Append a finished episode (all its states, final one included)."""
+        states = np.asarray(states, np.float32)
+        n = len(states)
+        if n == 0:
+            return
+        if n > self.capacity:
+            raise ValueError(f"an episode of {n} states does not fit an archive of {self.capacity}")
+        ids = np.arange(self.total, self.total + n)
+        rows = ids % self.capacity
+        first, last = self.total, self.total + n - 1
+        self.states[rows] = states
+        self.episode_last[rows] = last
+        self.traj_start[rows] = np.maximum(first, np.minimum(ids, last - self.traj_len + 1))
+        if self.device.type != "cpu":
+            self.states_t[torch.as_tensor(rows, device=self.device)] = torch.as_tensor(
+                states, device=self.device
+            )
+        self.total += n
+        new = states[-self.window :]
+        evict = max(0, self.searchable + len(new) - self.window)
+        self.backend.append(normalise(new), evict)
+        self.searchable = min(self.window, self.searchable + len(new))
+
+    # ------------------------------------------------------------------------------- reading
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Ids of the k most cosine-similar window states to each query (−1 where fewer than k
+        are stored) and their similarities. queries: (n, obs_dim)."""
+        scores, pos = self.backend.search(normalise(np.atleast_2d(queries)), k)
+        ids = np.where(pos >= 0, pos + self.oldest_searchable, -1)
+        return ids.astype(np.int64), scores
+
+    def random_ids(self, n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+        """k uniformly drawn window ids per row (the `random` ablation)."""
+        if self.searchable == 0:
+            return np.full((n, k), -1, np.int64)
+        return rng.integers(self.oldest_searchable, self.total, size=(n, k))
+
+    def _rows(self, ids: np.ndarray) -> np.ndarray:
+        return np.where(ids >= 0, ids % self.capacity, self.capacity)
+
+    def readable(self, ids: np.ndarray) -> bool:
+        """Whether every id is −1 or still in the archive."""
+        ids = np.asarray(ids)
+        live = ids[ids >= 0]
+        return bool(np.all((live < self.total) & (live >= self.total - self.capacity)))
+
+    def trajectory_ids(self, ids: np.ndarray) -> np.ndarray:
+        """(…, k) key ids → (…, k, D) ids of their trajectories (−1 stays −1)."""
+        rows = self._rows(ids)
+        start, last = self.traj_start[rows], self.episode_last[rows]
+        traj = np.minimum(start[..., None] + np.arange(self.traj_len), last[..., None])
+        return np.where(ids[..., None] >= 0, traj, -1)
+
+    def trajectories(self, ids: np.ndarray) -> np.ndarray:
+        """(…, k) key ids → (…, k·D, obs_dim) states, each key's D states in time order."""
+        traj = self.trajectory_ids(ids)
+        out = self.states[self._rows(traj)]
+        return out.reshape(*ids.shape[:-1], -1, self.obs_dim)
+
+    def trajectories_t(self, ids: Tensor) -> Tensor:
+        """Batched `trajectories` for updates: (B, k) id tensor → (B, k·D, obs_dim) on device."""
+        rows = torch.as_tensor(self._rows(self.trajectory_ids(ids.cpu().numpy())))
+        flat = rows.reshape(-1).to(self.states_t.device)
+        return self.states_t.index_select(0, flat).reshape(ids.shape[0], -1, self.obs_dim)
+
+    # ---------------------------------------------------------------------------- checkpoints
+    def state_dict(self, last: int | None = None) -> dict[str, Any]:
+        """The latest `last` states (all archived ones by default) with their episode layout;
+        a snapshot passes `last=window`: what finetuning may retrieve."""
+        n = min(self.total, self.capacity if last is None else last)
+        ids = np.arange(self.total - n, self.total)
+        rows = ids % self.capacity
+        return {
+            "states": torch.from_numpy(self.states[rows].copy()),
+            "ids": torch.from_numpy(ids),
+            "episode_last": torch.from_numpy(self.episode_last[rows].copy()),
+            "traj_start": torch.from_numpy(self.traj_start[rows].copy()),
+            "total": self.total,
+            "window": self.window,
+            "traj_len": self.traj_len,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore stored states under their original ids; the newest `window` become the
+        searchable window (this memory's window, which may differ from the saved one)."""
+        if state["traj_len"] != self.traj_len:
+            raise ConfigError(
+                f"the saved reference memory has sr.D={state['traj_len']}, not sr.D={self.traj_len}"
+            )
+        ids = state["ids"].numpy()
+        if len(ids) > self.capacity:
+            ids = ids[-self.capacity :]
+        n = len(ids)
+        rows = ids % self.capacity
+        self.states[rows] = state["states"].numpy()[-n:]
+        self.episode_last[rows] = state["episode_last"].numpy()[-n:]
+        self.traj_start[rows] = state["traj_start"].numpy()[-n:]
+        self.total = int(state["total"])
+        self._sync_device()
+        self.backend.reset()
+        self.searchable = min(self.window, n)
+        if self.searchable:
+            self.backend.append(normalise(self.states[rows[-self.searchable :]]), 0)

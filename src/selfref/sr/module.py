@@ -1,0 +1,264 @@
+"""Self-Reference glue: what happens at act time, at episode ends, and inside a DDPG update.
+
+At act time `retrieve` forms a query (learned, the state itself, or none), searches the reference
+memory and returns k key ids; the training loop stores them with the transition. Inside an update
+`references` turns stored ids into the (B, k·D, obs_dim) states the aggregators attend to (or,
+in the `noise` ablation, draws the N(0, 1) reference vector itself). The aggregators live in the
+actor and the critic (`selfref.agents.ddpg`), so they are saved, copied to the target critic and
+optimised with them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from selfref.errors import ConfigError
+from selfref.replay import Batch
+from selfref.sr.aggregate import ENCODERS
+from selfref.sr.memory import BACKENDS, ReferenceMemory
+from selfref.sr.query import PPOConfig, QueryModule
+
+MODES = ("query", "nn", "random", "noise")
+
+
+@dataclass
+class SRConfig:
+    enabled: bool = False
+    mode: str = "query"  # query | nn | random | noise (the paper's reference-vector ablation)
+    k: int = 10
+    D: int = 5
+    window: int = 100_000
+    ref_dim: int = 256
+    heads: int = 4
+    encoder: str = "linear"  # linear | mlp (K/V encoders)
+    out_proj: bool = True  # MHA output projection
+    backend: str = "auto"  # auto | faiss | torch
+    requery: bool = False  # re-run query + search on each minibatch instead of stored ids
+    freeze_critic_aggregator: bool = True  # in finetuning (paper, appendix)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SRConfig:
+        d = dict(d)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown sr keys: {', '.join(unknown)}; valid: {', '.join(known)}")
+        ppo = dict(d.pop("ppo", {}) or {})
+        ppo_known = {f.name for f in fields(PPOConfig)}
+        bad = sorted(set(ppo) - ppo_known)
+        if bad:
+            raise ConfigError(
+                f"unknown sr.ppo keys: {', '.join(bad)}; valid: {', '.join(sorted(ppo_known))}"
+            )
+        cfg = cls(**d, ppo=PPOConfig(**ppo))
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"unknown sr.mode {self.mode!r}; valid choices: {', '.join(MODES)}")
+        for key in ("k", "D", "ref_dim", "heads"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"sr.{key}={value!r} is invalid; valid values: integers >= 1")
+        if not isinstance(self.window, int) or self.window < self.k * self.D:
+            raise ConfigError(
+                f"sr.window={self.window!r} is invalid; valid values: integers >= "
+                f"sr.k * sr.D = {self.k * self.D}"
+            )
+        if self.ref_dim % self.heads:
+            raise ConfigError(
+                f"sr.ref_dim={self.ref_dim} is not divisible by sr.heads={self.heads}; "
+                "choose heads that divide ref_dim"
+            )
+        if self.encoder not in ENCODERS:
+            raise ConfigError(
+                f"unknown sr.encoder {self.encoder!r}; valid choices: {', '.join(ENCODERS)}"
+            )
+        if self.backend not in BACKENDS:
+            raise ConfigError(
+                f"unknown sr.backend {self.backend!r}; valid choices: {', '.join(BACKENDS)}"
+            )
+        for key in ("num_steps", "num_minibatches", "update_epochs", "hidden_dim"):
+            value = getattr(self.ppo, key)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"sr.ppo.{key}={value!r} is invalid; valid values: integers >= 1")
+
+    @property
+    def tag(self) -> str:
+        """Suffix of run directory names: '' (off), '_sr', '_sr-nn', …"""
+        if not self.enabled:
+            return ""
+        return "_sr" if self.mode == "query" else f"_sr-{self.mode}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class SelfReference:
+    def __init__(
+        self,
+        cfg: SRConfig,
+        obs_dim: int,
+        skill_dim: int,
+        device: torch.device,
+        archive: int,
+        seed: int = 0,
+    ) -> None:
+        self.cfg, self.obs_dim, self.skill_dim, self.device = cfg, obs_dim, skill_dim, device
+        self.k, self.D = cfg.k, cfg.D
+        self.memory = ReferenceMemory(obs_dim, cfg.window, archive, cfg.D, cfg.backend, device)
+        self.query: QueryModule | None = None
+        if cfg.mode == "query":
+            self.query = QueryModule(obs_dim + skill_dim, obs_dim, device, cfg.ppo)
+        self.rng = np.random.default_rng(seed + 77_777)
+        self.finetuning = False
+        self.query_episode = False  # whether the current episode queries with the module
+        self.episodes = 0
+        self.query_episodes = 0
+        self._episode_states: list[np.ndarray] = []
+        self._last_scores: np.ndarray | None = None
+
+    @property
+    def uses_ids(self) -> bool:
+        """Whether transitions carry key ids (all modes but `noise`)."""
+        return self.cfg.mode != "noise"
+
+    def set_reward_fn(self, fn: Callable[[Batch], Tensor] | None) -> None:
+        if self.query is not None:
+            self.query.reward_fn = fn
+
+    def start_finetune(self, num_iterations: int) -> None:
+        """Finetuning: the module queries (and is trained) every episode, with a fresh optimiser
+        and anneal."""
+        self.finetuning = True
+        if self.query is not None:
+            self.query.num_iterations = num_iterations
+
+    # --------------------------------------------------------------------------------- acting
+    def begin_episode(self) -> None:
+        """Pretraining queries with the module on every other episode (the first included) and
+        with the state itself on the others; finetuning always uses the module."""
+        self.query_episode = self.query is not None and (self.finetuning or self.episodes % 2 == 0)
+        self._episode_states = []
+
+    def retrieve(
+        self,
+        obs: np.ndarray,
+        skill: np.ndarray | None,
+        explore: bool = True,
+        store: bool = True,
+        record: bool = True,
+    ) -> tuple[np.ndarray | None, dict[str, float]]:
+        """Key ids (k,) for `obs` and act-time metrics. `store` keeps obs for the memory (off for
+        evaluation episodes); `record` keeps the query step for PPO (off for final states)."""
+        if store:
+            self._episode_states.append(np.asarray(obs, np.float32).copy())
+        if not self.uses_ids:
+            return None, {}
+        metrics: dict[str, float] = {}
+        learned = self.query is not None and (self.query_episode or not store)
+        record = record and store and learned
+        x = obs if skill is None else np.concatenate([obs, skill]).astype(np.float32)
+        if record:
+            metrics.update(self.query.update_if_full(x))  # type: ignore[union-attr]
+        t0 = time.perf_counter()
+        if self.cfg.mode == "random":
+            ids = self.memory.random_ids(1, self.k, self.rng)[0]
+        else:
+            query = obs
+            if learned:
+                query = self.query.act(x, explore, record)  # type: ignore[union-attr]
+            ids_2d, scores = self.memory.search(query[None], self.k)
+            ids = ids_2d[0]
+            found = scores[0][ids >= 0]
+            if len(found):
+                metrics["sr/key_cosine"] = float(found.mean())
+        metrics["sr/retrieval_ms"] = (time.perf_counter() - t0) * 1e3
+        return ids, metrics
+
+    def record(
+        self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, reward: float, end: bool
+    ) -> dict[str, float]:
+        """After the env step of a query-module step: PPO bookkeeping (may run an update)."""
+        if self.query is None or not self.query_episode:
+            return {}
+        return self.query.record(obs, action, next_obs, reward, end)
+
+    def end_episode(self) -> dict[str, float]:
+        """Append the finished episode to the memory: from now on it is retrievable."""
+        self.memory.add_episode(np.stack(self._episode_states))
+        self._episode_states = []
+        self.episodes += 1
+        self.query_episodes += int(self.query_episode)
+        return {
+            "sr/query_episode_frac": self.query_episodes / self.episodes,
+            "sr/memory_size": float(len(self.memory)),
+        }
+
+    # ------------------------------------------------------------------------------- updates
+    def references(self, ids: Tensor | None, batch_size: int) -> Tensor:
+        """What the aggregators attend to for stored ids: (B, k·D, obs_dim) states; in the
+        `noise` ablation the reference vector itself, N(0, 1) of shape (B, U)."""
+        if not self.uses_ids:
+            return torch.randn(batch_size, self.cfg.ref_dim, device=self.device)
+        assert ids is not None
+        return self.memory.trajectories_t(ids)
+
+    def requery(self, obs: Tensor, skill: Tensor | None) -> Tensor:
+        """`sr.requery`: search again for minibatch states with today's query module."""
+        n = obs.shape[0]
+        if self.cfg.mode == "random":
+            ids = self.memory.random_ids(n, self.k, self.rng)
+        else:
+            query = obs
+            if self.query is not None:
+                x = obs if skill is None else torch.cat([obs, skill], dim=-1)
+                with torch.no_grad():
+                    query = self.query.policy.dist(x).sample()
+            ids, _ = self.memory.search(query.cpu().numpy(), self.k)
+        return torch.as_tensor(ids, device=self.device)
+
+    # ----------------------------------------------------------------------------- snapshots
+    def snapshot_state_dict(self) -> dict[str, Any]:
+        """What finetuning starts from: the query policy and the retrievable window."""
+        return {
+            "config": self.cfg.to_dict(),
+            "query": self.query.policy.state_dict() if self.query is not None else None,
+            "memory": self.memory.state_dict(last=self.cfg.window),
+        }
+
+    def load_snapshot(self, state: dict[str, Any]) -> None:
+        if self.query is not None and state.get("query") is not None:
+            self.query.policy.load_state_dict(state["query"])
+        self.memory.load_state_dict(state["memory"])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "query": self.query.state_dict() if self.query is not None else None,
+            "memory": self.memory.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "episodes": self.episodes,
+            "query_episodes": self.query_episodes,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if self.query is not None:
+            self.query.load_state_dict(state["query"])
+        self.memory.load_state_dict(state["memory"])
+        self.rng.bit_generator.state = state["rng"]
+        self.episodes, self.query_episodes = state["episodes"], state["query_episodes"]
+
+
+def ppo_iterations(query_steps: int, num_steps: int) -> int:
+    """PPO iterations a run plans for (CleanRL anneals the learning rate over them)."""
+    return max(1, math.ceil(query_steps / num_steps))
