@@ -73,8 +73,14 @@ class Actor(nn.Module):
     ) -> Tensor:
         x = _cat(obs, skill)
         feature = self.trunk(x)
-        u = self.aggregator(x, refs) if self.aggregator is not None and refs is not None else refs
-        return torch.tanh(self.policy(_cat(feature, u)))
+        if self.aggregator is None or refs is None:
+            return torch.tanh(self.policy(_cat(feature, refs)))
+        # policy[0] on [feature, u], with u's part computed by the aggregator without forming u.
+        first: nn.Linear = self.policy[0]  # type: ignore[assignment]
+        h = feature.shape[-1]
+        pre = F.linear(feature, first.weight[:, :h], first.bias)
+        pre = pre + self.aggregator.project(x, refs, first.weight[:, h:].T)
+        return torch.tanh(self.policy[1:](pre))
 
 
 class TwinHeads(nn.Module):
@@ -93,14 +99,18 @@ class TwinHeads(nn.Module):
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(num, 1, b)))
 
-    def forward(self, h: Tensor) -> Tensor:
-        """h: (B, in_dim) → (num, B, 1)."""
-        x = h.unsqueeze(0).expand(self.weights[0].shape[0], -1, -1)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b, x, w)
-            if i < last:
-                x = F.relu(x)
+    def forward(self, h: Tensor, extra: Tensor | None = None) -> Tensor:
+        """h: (B, d ≤ in_dim) → (num, B, 1). `extra` (num, B, hidden), when given, is the first
+        layer's contribution of the inputs past h (Self-Reference's u, computed by its owner)."""
+        w0 = self.weights[0]
+        x = h.unsqueeze(0).expand(w0.shape[0], -1, -1)
+        x = torch.baddbmm(
+            self.biases[0], x, w0 if h.shape[-1] == w0.shape[1] else w0[:, : h.shape[-1]]
+        )
+        if extra is not None:
+            x = x + extra
+        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
+            x = torch.baddbmm(b, F.relu(x), w)
         return x
 
 
@@ -126,12 +136,17 @@ class Critic(nn.Module):
         )
         self.trunk.apply(weight_init)
         self.heads = TwinHeads(hidden_dim + ref_dim, hidden_dim)
+        self.hidden_dim = hidden_dim
         self.aggregator = aggregator
 
     def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
-        if self.aggregator is None or refs is None:
-            return refs
-        return self.aggregator(_cat(obs, skill), refs)
+        """The reference vector's contribution to both heads' first layer: (2, B, hidden)."""
+        if refs is None:
+            return None
+        w = self.heads.weights[0][:, self.hidden_dim :]  # (2, U, hidden)
+        if self.aggregator is None:  # `noise`: refs is u itself
+            return refs @ w
+        return self.aggregator.project(_cat(obs, skill), refs, w)
 
     def forward(
         self,
@@ -139,14 +154,14 @@ class Critic(nn.Module):
         action: Tensor,
         skill: Tensor | None = None,
         refs: Tensor | None = None,
-        u: Tensor | None = None,
+        ref_term: Tensor | None = None,
     ) -> Tensor:
-        """Returns both Q estimates stacked: (2, B, 1). `u`, when given, is a reference vector
-        computed already by `reference` (it is the same for every action)."""
+        """Returns both Q estimates stacked: (2, B, 1). `ref_term`, when given, is `reference`'s
+        output computed already (it is the same for every action)."""
         feature = self.trunk(_cat(obs, skill, action))
-        if u is None:
-            u = self.reference(obs, skill, refs)
-        return self.heads(_cat(feature, u))
+        if ref_term is None:
+            ref_term = self.reference(obs, skill, refs)
+        return self.heads(feature, ref_term)
 
 
 class DDPG:
@@ -314,12 +329,12 @@ class DDPG:
     ) -> dict[str, float]:
         action = noisy_action(self.actor(obs, skill, refs), self.stddev(step), self.stddev_clip)
         with torch.no_grad():  # the critic's u is action-free: no gradient reaches the actor
-            u = self.critic.reference(obs, skill, refs)
-        q = self.critic(obs, action, skill, u=u).min(dim=0).values
+            ref_term = self.critic.reference(obs, skill, refs)
+        q = self.critic(obs, action, skill, ref_term=ref_term).min(dim=0).values
         loss = -q.mean()
         # Gradients for the actor only: autograd skips the critic's weight gradients entirely.
         params = list(self.actor.parameters())
-        grads = torch.autograd.grad(loss, params)
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
         for p, g in zip(params, grads, strict=True):
             p.grad = g
         self.actor_opt.step()

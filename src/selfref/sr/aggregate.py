@@ -73,13 +73,12 @@ class Aggregator(nn.Module):
             u = self.token_attention(x, refs)
         return self.out(u)
 
-    def _linear_attention(self, x: Tensor, refs: Tensor) -> Tensor:
+    def _attend(self, x: Tensor, refs: Tensor) -> tuple[Tensor, Tensor]:
+        """Linear path: per head, Σ_j α_hj s_j (B, H, obs) and β_h (B, H, D)."""
         b, n, _ = refs.shape
         h, dh, steps = self.heads, self.head_dim, self.traj_len
         k_enc: nn.Linear = self.k_enc  # type: ignore[assignment]
-        v_enc: nn.Linear = self.v_enc  # type: ignore[assignment]
         wk = k_enc.weight.view(h, dh, self.obs_dim)
-        wv = v_enc.weight.view(h, dh, self.obs_dim)
         t = self.time.view(steps, h, dh)
         q = self.q_enc(x).view(b, h, dh) * (1.0 / math.sqrt(dh))
         qk = torch.einsum("bhd,hdo->bho", q, wk)  # W_kᵀ q per head: (B, H, obs)
@@ -89,12 +88,44 @@ class Aggregator(nn.Module):
         alpha = torch.softmax(scores, dim=-1)
         mixed = torch.bmm(alpha, refs)  # Σ α s: (B, H, obs)
         per_step = alpha.view(b, h, -1, steps).sum(dim=2)  # β: (B, H, D)
+        return mixed, per_step
+
+    def _linear_attention(self, x: Tensor, refs: Tensor) -> Tensor:
+        b = refs.shape[0]
+        h, dh, steps = self.heads, self.head_dim, self.traj_len
+        v_enc: nn.Linear = self.v_enc  # type: ignore[assignment]
+        mixed, per_step = self._attend(x, refs)
         u = (
-            torch.einsum("bho,hdo->bhd", mixed, wv)
+            torch.einsum("bho,hdo->bhd", mixed, v_enc.weight.view(h, dh, self.obs_dim))
             + v_enc.bias.view(h, dh)
-            + torch.einsum("bht,thd->bhd", per_step, t)
+            + torch.einsum("bht,thd->bhd", per_step, self.time.view(steps, h, dh))
         )
         return u.reshape(b, self.ref_dim)
+
+    def project(self, x: Tensor, refs: Tensor, weight: Tensor) -> Tensor:
+        """u @ weight, the reference vector's contribution to the layer that consumes it, for
+        weight (U, out) → (B, out) or (n, U, out) → (n, B, out), without forming u.
+
+        u is linear in [Σα s, β] (per head), so u @ W = [Σα s, β] @ (G W) + c, where G stacks
+        the heads' value and time blocks (through the output projection): one (H·(obs+D))-wide
+        GEMM per sample instead of two U-wide ones. Same function and parameters as
+        `forward(x, refs) @ weight`, so the same gradients."""
+        if self.encoder != "linear":
+            return self.forward(x, refs) @ weight
+        b = refs.shape[0]
+        h, dh = self.heads, self.head_dim
+        v_enc: nn.Linear = self.v_enc  # type: ignore[assignment]
+        mixed, per_step = self._attend(x, refs)
+        feats = torch.cat([mixed.reshape(b, -1), per_step.reshape(b, -1)], dim=1)
+        wv = v_enc.weight.view(h, dh, self.obs_dim).transpose(1, 2)  # (H, obs, dh)
+        t = self.time.view(self.traj_len, h, dh).transpose(0, 1)  # (H, D, dh)
+        g = torch.cat([torch.block_diag(*wv.unbind(0)), torch.block_diag(*t.unbind(0))])
+        bias: Tensor = v_enc.bias  # (U,): u = z W_oᵀ + b_o with z = feats G + b_v
+        if isinstance(self.out, nn.Linear):
+            g = g @ self.out.weight.T
+            bias = bias @ self.out.weight.T + self.out.bias
+        out = feats @ (g @ weight)
+        return out + (bias @ weight).unsqueeze(-2)
 
     def token_attention(self, x: Tensor, refs: Tensor) -> Tensor:
         """Attention over materialised tokens (the textbook computation, before `out`)."""

@@ -1,0 +1,218 @@
+"""What Self-Reference costs, part by part, at the paper's settings (k 10, D 5, U 256, batch 512).
+
+1. act-time query + retrieval per env step (query-module forward + kNN search + trajectory
+   gather + the actor's aggregator), for windows of 10k, 100k and 1M states, per backend;
+2. the SR overhead per DDPG+RND update (same batch, SR off vs on, interleaved repeats);
+3. memory with and without SR at replay capacity 1e6 (arrays filled, so pages are resident).
+
+    python benchmarks/sr_overhead.py                     # walker and quadruped, ~3 min
+    python benchmarks/sr_overhead.py --domains walker --windows 100000
+
+End-to-end FPS ratios come from `benchmarks/train_speed.py --sr off on`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from selfref.agents import make_agent
+from selfref.replay import ReplayBuffer
+from selfref.sr import SRConfig
+
+OBS_DIM = {"walker": 24, "quadruped": 78}
+ACTION_DIM = {"walker": 6, "quadruped": 12}
+DDPG = {
+    "hidden_dim": 256,
+    "lr": 1e-4,
+    "critic_target_tau": 0.01,
+    "stddev_schedule": 0.2,
+    "stddev_clip": 0.3,
+}
+EPISODE = 1001  # states per dm_control episode (1000 steps + the final one)
+
+
+def fill_memory(sr: Any, n: int, obs_dim: int, rng: np.random.Generator) -> None:
+    """n synthetic states in episodes of 1001 (search cost depends on count and width only)."""
+    for start in range(0, n, EPISODE):
+        sr.memory.add_episode(rng.standard_normal((min(EPISODE, n - start), obs_dim), np.float32))
+
+
+def act_latency(domain: str, window: int, backend: str, repeats: int) -> dict[str, float]:
+    obs_dim, device = OBS_DIM[domain], torch.device("cpu")
+    cfg = SRConfig(enabled=True, window=window, backend=backend)
+    agent = make_agent(
+        "rnd", obs_dim, ACTION_DIM[domain], device, DDPG, {}, 0, cfg, sr_archive=window
+    )
+    sr = agent.sr
+    assert sr is not None
+    rng = np.random.default_rng(0)
+    fill_memory(sr, window, obs_dim, rng)
+    sr.begin_episode()  # episode 0: the query module is used
+    obs = rng.standard_normal((repeats + 10, obs_dim), np.float32)
+    retrieve, act = [], []
+    for i, o in enumerate(obs):
+        t0 = time.perf_counter()
+        ids, _ = sr.retrieve(o, None, store=False)  # store=False: the episode list stays empty
+        t1 = time.perf_counter()
+        agent.act(o, {}, 10**9, eval_mode=False, sr_keys=ids)
+        t2 = time.perf_counter()
+        if i >= 10:
+            retrieve.append(t1 - t0)
+            act.append(t2 - t0)
+    return {
+        "retrieve_ms": 1e3 * float(np.median(retrieve)),
+        "act_total_ms": 1e3 * float(np.median(act)),
+    }
+
+
+def act_plain_ms(domain: str, repeats: int) -> float:
+    agent = make_agent("rnd", OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu"), DDPG, {}, 0)
+    obs = np.random.default_rng(0).standard_normal((repeats + 10, OBS_DIM[domain]), np.float32)
+    times = []
+    for i, o in enumerate(obs):
+        t0 = time.perf_counter()
+        agent.act(o, {}, 10**9, eval_mode=False)
+        if i >= 10:
+            times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def update_overhead(domain: str, repeats: int) -> dict[str, float]:
+    """Median update time, SR off vs on, on the same kind of batch, interleaved."""
+    obs_dim, act_dim, device = OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu")
+    rng = np.random.default_rng(0)
+    cfg = SRConfig(enabled=True, window=100_000)
+    agents = {
+        "off": make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0),
+        "on": make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg, 200_000),
+    }
+    sr = agents["on"].sr
+    assert sr is not None
+    fill_memory(sr, 100_000, obs_dim, rng)
+    replay = ReplayBuffer(
+        obs_dim, act_dim, 60_000, extra_specs={"sr_keys": ((cfg.k,), np.int64)}, seed=0
+    )
+    for _ in range(50):
+        for _ in range(1000):
+            ids = rng.integers(0, 100_000, cfg.k)
+            replay.add(
+                rng.standard_normal(obs_dim, np.float32),
+                rng.uniform(-1, 1, act_dim).astype(np.float32),
+                1.0,
+                1.0,
+                sr_keys=ids,
+            )
+        replay.end_episode(rng.standard_normal(obs_dim, np.float32), sr_keys=ids)
+    times: dict[str, list[float]] = {"off": [], "on": [], "on_gather": []}
+    for i in range(repeats + 3):
+        for name, agent in agents.items():
+            batch = replay.sample(512)
+            t0 = time.perf_counter()
+            if name == "on":
+                agent.references(batch)
+            t1 = time.perf_counter()
+            agent.update(batch, 10**6, reward_free=True)
+            t2 = time.perf_counter()
+            if i >= 3:
+                times[name].append(t2 - t0)
+                if name == "on":
+                    times["on_gather"].append(t1 - t0)
+    off, on = (1e3 * float(np.median(times[k])) for k in ("off", "on"))
+    gather = 1e3 * float(np.median(times["on_gather"]))
+    # `on` above ran the gather twice (once timed alone); remove the extra one.
+    on -= gather
+    return {"update_off_ms": off, "update_on_ms": on, "gather_ms": gather, "ratio": on / off}
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
+    """Resident MB of a full replay (and, with SR, key ids + the memory's archive)."""
+    obs_dim, act_dim, device = OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu")
+    out = {}
+    for sr_on in (False, True):
+        gc.collect()
+        base = rss_mb()
+        extra = {"sr_keys": ((10,), np.int64)} if sr_on else {}
+        replay = ReplayBuffer(obs_dim, act_dim, capacity, extra_specs=extra)
+        for arr in (replay.obs, replay.action, replay.reward, replay.discount, replay.episode):
+            arr.fill(1)
+        for arr in replay.extras.values():
+            arr.fill(1)
+        held: list[Any] = [replay]
+        if sr_on:
+            cfg = SRConfig(enabled=True)
+            agent = make_agent(
+                "rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg, cfg.window + capacity + cfg.D
+            )
+            assert agent.sr is not None
+            mem = agent.sr.memory
+            for arr in (mem.states, mem.traj_start, mem.episode_last):
+                arr.fill(1)
+            fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
+            held.append(agent)
+        out["sr_on_mb" if sr_on else "sr_off_mb"] = rss_mb() - base
+        del held, replay
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--domains", nargs="+", default=["walker", "quadruped"])
+    parser.add_argument("--windows", nargs="+", type=int, default=[10_000, 100_000, 1_000_000])
+    parser.add_argument("--backends", nargs="+", default=["torch", "faiss"])
+    parser.add_argument("--repeats", type=int, default=300, help="act-time samples")
+    parser.add_argument("--updates", type=int, default=30, help="timed updates per variant")
+    parser.add_argument("--capacity", type=int, default=1_000_000)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sr_overhead.json"))
+    args = parser.parse_args()
+
+    result: dict[str, Any] = {
+        "command": " ".join(sys.argv),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu": platform.processor() or platform.machine(),
+        "act": [],
+        "update": [],
+        "memory": [],
+    }
+    for domain in args.domains:
+        plain = act_plain_ms(domain, args.repeats)
+        for window in args.windows:
+            for backend in args.backends:
+                row = {"domain": domain, "window": window, "backend": backend}
+                row |= act_latency(domain, window, backend, args.repeats)
+                row["act_no_sr_ms"] = plain
+                print(row, flush=True)
+                result["act"].append(row)
+        row = {"domain": domain, **update_overhead(domain, args.updates)}
+        print(row, flush=True)
+        result["update"].append(row)
+        row = {"domain": domain, "capacity": args.capacity}
+        row |= memory_footprint(domain, args.capacity)
+        print(row, flush=True)
+        result["memory"].append(row)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"written: {args.out}")
+
+
+if __name__ == "__main__":
+    main()
