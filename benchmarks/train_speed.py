@@ -11,6 +11,10 @@ above 1 is acting, buffer, logging and loop overhead. All figures come from the 
     python benchmarks/train_speed.py --domains walker --episodes 3 --matmul-precision medium
     python benchmarks/train_speed.py --domains walker --episodes 3 \
         --agents icm disagreement rnd apt proto diayn smm aps cic moss   # all ten, ~9 min
+    python benchmarks/train_speed.py --sr off on          # Self-Reference vs none, same run
+
+With `--sr on` the reference memory is first filled with `--sr-prefill` synthetic states (default
+100k, the paper's window), so retrieval is timed at its paper-setting size from the first frame.
 
 URLB's own code pretrains RND on walker at ~29 FPS on the 2-core reference machine
 (DEVELOPERS.md); the table reports our FPS against that figure.
@@ -26,6 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import torch
 from hydra import compose, initialize_config_dir
@@ -36,7 +41,24 @@ from selfref.train.workspace import Workspace
 URLB_WALKER_RND_FPS = 29.0
 
 
-def loop_timings(agent: str, domain: str, episodes: int, overrides: list[str]) -> dict:
+class PrefilledWorkspace(Workspace):
+    """A workspace whose SR reference memory starts full (synthetic states: search and gather
+    costs depend only on how many states there are and their width)."""
+
+    prefill = 0
+
+    def _build(self) -> None:
+        super()._build()
+        if self.sr is not None and self.prefill:
+            rng = np.random.default_rng(0)
+            for start in range(0, self.prefill, 1001):
+                n = min(1001, self.prefill - start)
+                self.sr.memory.add_episode(rng.standard_normal((n, self.env.obs_dim), np.float32))
+
+
+def loop_timings(
+    agent: str, domain: str, episodes: int, overrides: list[str], prefill: int = 0
+) -> dict:
     with (
         tempfile.TemporaryDirectory() as tmp,
         initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"),
@@ -56,7 +78,8 @@ def loop_timings(agent: str, domain: str, episodes: int, overrides: list[str]) -
                 *overrides,
             ],
         )
-        ws = Workspace(cfg, Path(tmp) / "run")
+        PrefilledWorkspace.prefill = prefill
+        ws = PrefilledWorkspace(cfg, Path(tmp) / "run")
         t0 = time.perf_counter()
         ws.run()
         wall = time.perf_counter() - t0
@@ -70,6 +93,9 @@ def loop_timings(agent: str, domain: str, episodes: int, overrides: list[str]) -
             "sample_ms": float(steady["time/sample_ms"].median()),
             "update_ms": float(steady["time/update_ms"].median()),
             "update_every": int(cfg.ddpg.update_every_steps),
+            "retrieval_ms": float(steady["sr/retrieval_ms"].median())
+            if "sr/retrieval_ms" in steady
+            else 0.0,
             "wall_s": wall,
         }
 
@@ -80,13 +106,20 @@ def main() -> None:
     parser.add_argument("--domains", nargs="+", default=["walker", "quadruped"])
     parser.add_argument("--episodes", type=int, default=5, help="timed episodes after seeding")
     parser.add_argument("--matmul-precision", default="highest")
+    parser.add_argument("--sr", nargs="+", default=["off"], choices=["off", "on"])
+    parser.add_argument("--sr-prefill", type=int, default=100_000)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/train_speed.json"))
     args = parser.parse_args()
 
     rows = []
-    for agent, domain in ((a, d) for a in args.agents for d in args.domains):
+    combos = ((a, d, sr) for a in args.agents for d in args.domains for sr in args.sr)
+    for agent, domain, sr in combos:
         m = loop_timings(
-            agent, domain, args.episodes, [f"matmul_precision={args.matmul_precision}"]
+            agent,
+            domain,
+            args.episodes,
+            [f"matmul_precision={args.matmul_precision}", f"sr={sr}"],
+            prefill=args.sr_prefill if sr == "on" else 0,
         )
         floor = m["env_step_ms"] + m["update_ms"] / m["update_every"]
         frame = 1e3 / m["fps"]
@@ -94,7 +127,9 @@ def main() -> None:
             {
                 "agent": agent,
                 "domain": domain,
+                "sr": sr,
                 "fps": m["fps"],
+                "retrieval_ms": m["retrieval_ms"],
                 "env_step_ms": m["env_step_ms"],
                 "act_ms": m["act_ms"],
                 "sample_ms": m["sample_ms"],
@@ -108,6 +143,9 @@ def main() -> None:
         print(f"{agent} {domain}: {rows[-1]}", flush=True)
 
     table = pd.DataFrame(rows)
+    if "on" in args.sr and "off" in args.sr:
+        base = table[table.sr == "off"].set_index(["agent", "domain"])["fps"]
+        table["fps/fps_no_sr"] = [r.fps / base[(r.agent, r.domain)] for r in table.itertuples()]
     print()
     print(
         f"matmul_precision={args.matmul_precision}, torch {torch.__version__}, "
@@ -122,7 +160,7 @@ def main() -> None:
                 "matmul_precision": args.matmul_precision,
                 "torch": torch.__version__,
                 "threads": torch.get_num_threads(),
-                "rows": rows,
+                "rows": table.to_dict(orient="records"),
             },
             indent=2,
         )

@@ -66,6 +66,15 @@ class Actor(nn.Module):
             nn.Linear(hidden_dim, action_dim),
         )
         self.apply(weight_init)
+        # policy[0] acts on [feature, u]; u's columns are kept as their own parameter (U, H), so
+        # that the two parts are computed (and differentiated) separately, without slicing.
+        self.ref_weight: nn.Parameter | None = None
+        if ref_dim:
+            first: nn.Linear = self.policy[0]  # type: ignore[assignment]
+            full = first.weight.data
+            first.weight = nn.Parameter(full[:, :hidden_dim].clone())
+            first.in_features = hidden_dim
+            self.ref_weight = nn.Parameter(full[:, hidden_dim:].T.clone())
         self.aggregator = aggregator  # after weight_init: it keeps its own initialisation
 
     def forward(
@@ -73,23 +82,24 @@ class Actor(nn.Module):
     ) -> Tensor:
         x = _cat(obs, skill)
         feature = self.trunk(x)
-        if self.aggregator is None or refs is None:
-            return torch.tanh(self.policy(_cat(feature, refs)))
-        # policy[0] on [feature, u], with u's part computed by the aggregator without forming u.
-        first: nn.Linear = self.policy[0]  # type: ignore[assignment]
-        h = feature.shape[-1]
-        pre = F.linear(feature, first.weight[:, :h], first.bias)
-        pre = pre + self.aggregator.project(x, refs, first.weight[:, h:].T)
-        return torch.tanh(self.policy[1:](pre))
+        if self.ref_weight is None or refs is None:
+            return torch.tanh(self.policy(feature))
+        # policy[0] on [feature, u]: u's part comes from the aggregator without forming u (or is
+        # u @ W itself in the `noise` ablation, where refs is u).
+        if self.aggregator is None:
+            ref_term = refs @ self.ref_weight
+        else:
+            ref_term = self.aggregator.project(x, refs, self.ref_weight)
+        return torch.tanh(self.policy[1:](self.policy[0](feature) + ref_term))
 
 
 class TwinHeads(nn.Module):
     """Two Q heads evaluated as one batched matmul chain (an ensemble of 2): half the kernel
     launches of two separate MLPs, which matters at batch 512 on a CPU."""
 
-    def __init__(self, in_dim: int, hidden_dim: int, num: int = 2) -> None:
+    def __init__(self, in_dim: int, hidden_dim: int, num: int = 2, ref_dim: int = 0) -> None:
         super().__init__()
-        dims = [in_dim, hidden_dim, hidden_dim, 1]
+        dims = [in_dim + ref_dim, hidden_dim, hidden_dim, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for a, b in itertools.pairwise(dims):
@@ -98,17 +108,21 @@ class TwinHeads(nn.Module):
                 nn.init.orthogonal_(w[i].T)  # same init as nn.Linear(a, b) with weight_init
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(num, 1, b)))
+        # The first layer acts on [feature, u]; u's rows are a parameter of their own (as in
+        # Actor), initialised as part of the same orthogonal matrix.
+        self.ref_weight: nn.Parameter | None = None
+        if ref_dim:
+            full = self.weights[0].data
+            self.weights[0] = nn.Parameter(full[:, :in_dim].clone())
+            self.ref_weight = nn.Parameter(full[:, in_dim:].clone())
 
-    def forward(self, h: Tensor, extra: Tensor | None = None) -> Tensor:
-        """h: (B, d ≤ in_dim) → (num, B, 1). `extra` (num, B, hidden), when given, is the first
-        layer's contribution of the inputs past h (Self-Reference's u, computed by its owner)."""
+    def forward(self, h: Tensor, ref_term: Tensor | None = None) -> Tensor:
+        """h: (B, in_dim) → (num, B, 1). `ref_term` (num, B, hidden) is u's contribution to
+        the first layer (`Critic.reference`)."""
         w0 = self.weights[0]
         x = h.unsqueeze(0).expand(w0.shape[0], -1, -1)
-        x = torch.baddbmm(
-            self.biases[0], x, w0 if h.shape[-1] == w0.shape[1] else w0[:, : h.shape[-1]]
-        )
-        if extra is not None:
-            x = x + extra
+        b0 = self.biases[0] if ref_term is None else self.biases[0] + ref_term
+        x = torch.baddbmm(b0, x, w0)
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
             x = torch.baddbmm(b, F.relu(x), w)
         return x
@@ -135,15 +149,15 @@ class Critic(nn.Module):
             nn.Tanh(),
         )
         self.trunk.apply(weight_init)
-        self.heads = TwinHeads(hidden_dim + ref_dim, hidden_dim)
+        self.heads = TwinHeads(hidden_dim, hidden_dim, ref_dim=ref_dim)
         self.hidden_dim = hidden_dim
         self.aggregator = aggregator
 
     def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
         """The reference vector's contribution to both heads' first layer: (2, B, hidden)."""
-        if refs is None:
+        w = self.heads.ref_weight  # (2, U, hidden)
+        if refs is None or w is None:
             return None
-        w = self.heads.weights[0][:, self.hidden_dim :]  # (2, U, hidden)
         if self.aggregator is None:  # `noise`: refs is u itself
             return refs @ w
         return self.aggregator.project(_cat(obs, skill), refs, w)

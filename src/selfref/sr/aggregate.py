@@ -110,7 +110,8 @@ class Aggregator(nn.Module):
         the heads' value and time blocks (through the output projection): one (H·(obs+D))-wide
         GEMM per sample instead of two U-wide ones. Same function and parameters as
         `forward(x, refs) @ weight`, so the same gradients."""
-        if self.encoder != "linear":
+        if self.encoder != "linear" or refs.shape[0] < 64:
+            # Few rows (acting): assembling the combined matrix would cost more than forming u.
             return self.forward(x, refs) @ weight
         b = refs.shape[0]
         h, dh = self.heads, self.head_dim

@@ -158,11 +158,14 @@ class ReferenceMemory:
         self.device = torch.device(device)
         self.backend_name = backend
         self.backend = make_backend(backend, obs_dim, self.device)
-        # Row `capacity` is the all-zero sentinel that id −1 reads.
-        self.states = np.zeros((archive + 1, obs_dim), np.float32)
-        self.traj_start = np.zeros(archive + 1, np.int64)  # per key: its trajectory's first id
-        self.episode_last = np.zeros(archive + 1, np.int64)  # per state: its episode's last id
-        self.traj_start[archive] = self.episode_last[archive] = -1
+        # Rows [0, archive) are the ring; rows [archive, archive + D − 1) repeat its first D − 1
+        # rows, so that every trajectory is D consecutive rows (gathered as one block); the last
+        # D rows are zeros: the trajectory that id −1 reads.
+        rows = archive + 2 * traj_len - 1
+        self.sentinel = archive + traj_len - 1
+        self.states = np.zeros((rows, obs_dim), np.float32)
+        self.traj_start = np.full(rows, -1, np.int64)  # per key: its trajectory's first id
+        self.episode_last = np.full(rows, -1, np.int64)  # per state: its episode's last id
         self.total = 0  # states ever stored = the next global id
         self.searchable = 0  # states in the search index (= min(total, window))
         self._sync_device()
@@ -173,6 +176,14 @@ class ReferenceMemory:
             self.states_t = torch.from_numpy(self.states)
         else:
             self.states_t = torch.as_tensor(self.states, device=self.device)
+        # Row r of `windows` is the D consecutive states starting at archive row r.
+        d = self.traj_len * self.obs_dim
+        self.windows_t = self.states_t.as_strided((self.sentinel + 1, d), (self.obs_dim, 1))
+
+    def _refresh_mirror(self) -> None:
+        m = self.traj_len - 1
+        if m:
+            self.states[self.capacity : self.capacity + m] = self.states[:m]
 
     def __len__(self) -> int:
         return self.searchable
@@ -196,10 +207,11 @@ class ReferenceMemory:
         self.states[rows] = states
         self.episode_last[rows] = last
         self.traj_start[rows] = np.maximum(first, np.minimum(ids, last - self.traj_len + 1))
+        self._refresh_mirror()
         if self.device.type != "cpu":
-            self.states_t[torch.as_tensor(rows, device=self.device)] = torch.as_tensor(
-                states, device=self.device
-            )
+            touched = np.concatenate([rows, np.arange(self.capacity, self.sentinel)])
+            index = torch.as_tensor(touched, device=self.device)
+            self.states_t[index] = torch.as_tensor(self.states[touched], device=self.device)
         self.total += n
         new = states[-self.window :]
         evict = max(0, self.searchable + len(new) - self.window)
@@ -221,7 +233,7 @@ class ReferenceMemory:
         return rng.integers(self.oldest_searchable, self.total, size=(n, k))
 
     def _rows(self, ids: np.ndarray) -> np.ndarray:
-        return np.where(ids >= 0, ids % self.capacity, self.capacity)
+        return np.where(ids >= 0, ids % self.capacity, self.sentinel)
 
     def readable(self, ids: np.ndarray) -> bool:
         """Whether every id is −1 or still in the archive."""
@@ -243,10 +255,19 @@ class ReferenceMemory:
         return out.reshape(*ids.shape[:-1], -1, self.obs_dim)
 
     def trajectories_t(self, ids: Tensor) -> Tensor:
-        """Batched `trajectories` for updates: (B, k) id tensor → (B, k·D, obs_dim) on device."""
-        rows = torch.as_tensor(self._rows(self.trajectory_ids(ids.cpu().numpy())))
-        flat = rows.reshape(-1).to(self.states_t.device)
-        return self.states_t.index_select(0, flat).reshape(ids.shape[0], -1, self.obs_dim)
+        """Batched `trajectories` for updates: (B, k) id tensor → (B, k·D, obs_dim) on device.
+        Each trajectory is D consecutive archive rows, gathered as one block (unless it lies in
+        an episode shorter than D, whose repeated last state needs the row-by-row path)."""
+        keys = ids.cpu().numpy()
+        rows = self._rows(keys)
+        start, last = self.traj_start[rows], self.episode_last[rows]
+        if np.any((last - start < self.traj_len - 1) & (keys >= 0)):
+            traj = torch.as_tensor(self._rows(self.trajectory_ids(keys)))
+            flat = traj.reshape(-1).to(self.states_t.device)
+            return self.states_t.index_select(0, flat).reshape(ids.shape[0], -1, self.obs_dim)
+        first = torch.as_tensor(np.where(keys >= 0, start % self.capacity, self.sentinel))
+        blocks = self.windows_t.index_select(0, first.reshape(-1).to(self.states_t.device))
+        return blocks.reshape(ids.shape[0], -1, self.obs_dim)
 
     # ---------------------------------------------------------------------------- checkpoints
     def state_dict(self, last: int | None = None) -> dict[str, Any]:
@@ -281,6 +302,7 @@ class ReferenceMemory:
         self.episode_last[rows] = state["episode_last"].numpy()[-n:]
         self.traj_start[rows] = state["traj_start"].numpy()[-n:]
         self.total = int(state["total"])
+        self._refresh_mirror()
         self._sync_device()
         self.backend.reset()
         self.searchable = min(self.window, n)
