@@ -3,7 +3,7 @@
 1. act-time query + retrieval per env step (query-module forward + kNN search + trajectory
    gather + the actor's aggregator), for windows of 10k, 100k and 1M states, per backend;
 2. the SR overhead per DDPG+RND update (same batch, SR off vs on, interleaved repeats);
-3. memory with and without SR at replay capacity 1e6 (arrays filled, so pages are resident).
+3. memory with and without SR at replay capacity 1e6 (the arrays' sizes).
 
     python benchmarks/sr_overhead.py                     # walker and quadruped, ~3 min
     python benchmarks/sr_overhead.py --domains walker --windows 100000
@@ -14,10 +14,8 @@ End-to-end FPS ratios come from `benchmarks/train_speed.py --sr off on`.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import platform
-import resource
 import sys
 import time
 from pathlib import Path
@@ -101,7 +99,7 @@ def update_overhead(domain: str, repeats: int) -> dict[str, float]:
     assert sr is not None
     fill_memory(sr, 100_000, obs_dim, rng)
     replay = ReplayBuffer(
-        obs_dim, act_dim, 60_000, extra_specs={"sr_keys": ((cfg.k,), np.int64)}, seed=0
+        obs_dim, act_dim, 60_000, extra_specs={"sr_keys": ((cfg.k,), np.int32)}, seed=0
     )
     for _ in range(50):
         for _ in range(1000):
@@ -135,42 +133,35 @@ def update_overhead(domain: str, repeats: int) -> dict[str, float]:
     return {"update_off_ms": off, "update_on_ms": on, "gather_ms": gather, "ratio": on / off}
 
 
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
 def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
-    """Resident MB of a full replay (and, with SR, key ids + the memory's archive)."""
+    """MB held by a full replay of `capacity` rows, without and with SR (its key ids, the
+    memory's archive and per-state layout, and the search index of the window). Counted from the
+    arrays' sizes: exact, unlike RSS deltas, which allocator reuse blurs."""
     obs_dim, act_dim, device = OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu")
-    out = {}
-    for sr_on in (False, True):
-        gc.collect()
-        base = rss_mb()
-        extra = {"sr_keys": ((10,), np.int64)} if sr_on else {}
-        replay = ReplayBuffer(obs_dim, act_dim, capacity, extra_specs=extra)
-        for arr in (replay.obs, replay.action, replay.reward, replay.discount, replay.episode):
-            arr.fill(1)
-        for arr in replay.extras.values():
-            arr.fill(1)
-        held: list[Any] = [replay]
-        if sr_on:
-            cfg = SRConfig(enabled=True)
-            agent = make_agent(
-                "rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg, cfg.window + capacity + cfg.D
-            )
-            assert agent.sr is not None
-            mem = agent.sr.memory
-            for arr in (mem.states, mem.traj_start, mem.episode_last):
-                arr.fill(1)
-            fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
-            held.append(agent)
-        out["sr_on_mb" if sr_on else "sr_off_mb"] = rss_mb() - base
-        del held, replay
-    return out
+    cfg = SRConfig(enabled=True)
+    replay = ReplayBuffer(obs_dim, act_dim, capacity, extra_specs={"sr_keys": ((cfg.k,), np.int32)})
+    base = sum(
+        a.nbytes
+        for a in (replay.obs, replay.action, replay.reward, replay.discount, replay.episode)
+    )
+    keys = replay.extras["sr_keys"].nbytes
+    del replay
+    agent = make_agent(
+        "rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg, cfg.window + capacity + cfg.D
+    )
+    assert agent.sr is not None
+    mem = agent.sr.memory
+    fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
+    archive = mem.states.nbytes + mem.traj_start.nbytes + mem.episode_last.nbytes
+    index = cfg.window * obs_dim * 4  # the window's normalised keys in the backend
+    mb = 1 / 2**20
+    return {
+        "sr_off_mb": base * mb,
+        "sr_on_mb": (base + keys + archive + index) * mb,
+        "keys_mb": keys * mb,
+        "archive_mb": archive * mb,
+        "index_mb": index * mb,
+    }
 
 
 def main() -> None:

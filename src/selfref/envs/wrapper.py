@@ -7,6 +7,7 @@ manipulation `composer.Environment`) looks like.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import dm_env
@@ -79,6 +80,14 @@ class Env:
         self._action_spec = specs.BoundedArray(
             (self.action_dim,), np.float32, minimum=-1.0, maximum=1.0, name="action"
         )
+
+    @property
+    def max_episode_steps(self) -> int:
+        """Steps of this wrapper in a full episode (the dm_control time limit; 1000 underlying
+        steps when the limit is unknown)."""
+        limit = getattr(self._env, "_step_limit", 1000)
+        limit = 1000 if limit is None or not math.isfinite(limit) else limit
+        return math.ceil(math.ceil(limit) / self.action_repeat)
 
     # --- dm_env-like verbs -------------------------------------------------------------------
 

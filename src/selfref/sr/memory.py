@@ -7,10 +7,8 @@ windows over those ids matter:
   L2-normalised states), and only finished episodes are ever in it, because episodes are appended
   when they end: the current episode can never be retrieved.
 * the **archive**: the latest `archive` ≥ `window` states, kept so that the key ids stored with a
-  replay transition stay readable for as long as that transition can be sampled. A transition
-  stored at time t points into the window at t; it is overwritten after `replay capacity` more
-  rows, and the memory grows exactly as fast as the replay (both hold every state of every
-  episode), so `archive = window + replay capacity` is enough.
+  replay transition stay readable for as long as that transition can be sampled (see
+  `archive_size`).
 
 A key id expands to a trajectory of D ids: the key and the D − 1 states after it in its episode,
 or, when the key is closer than D steps to its episode's end, that episode's last D states (an
@@ -29,6 +27,17 @@ from torch import Tensor
 from selfref.errors import ConfigError
 
 BACKENDS = ("auto", "faiss", "torch")
+
+
+def archive_size(window: int, replay_capacity: int, traj_len: int, max_episode_steps: int) -> int:
+    """States to keep addressable so that no stored key id goes stale while its transition can
+    be sampled. A replay row written when the memory held M states points at trajectories
+    starting at ids ≥ M − window − (D − 1); it can be sampled until `replay_capacity` − 1 more
+    rows are written, during which the memory gains at most those rows plus the states of the
+    row's own episode written before it (episodes are appended when they end): ≤ capacity +
+    episode length. Hence window + capacity + D + episode states (tested with both rings
+    wrapping)."""
+    return window + replay_capacity + traj_len + max_episode_steps + 1
 
 
 def normalise(x: np.ndarray) -> np.ndarray:
@@ -259,6 +268,11 @@ class ReferenceMemory:
         Each trajectory is D consecutive archive rows, gathered as one block (unless it lies in
         an episode shorter than D, whose repeated last state needs the row-by-row path)."""
         keys = ids.cpu().numpy()
+        if not self.readable(keys):
+            raise RuntimeError(
+                "a stored SR key id points to a state the archive no longer holds; "
+                "the archive is smaller than archive_size(...) requires"
+            )
         rows = self._rows(keys)
         start, last = self.traj_start[rows], self.episode_last[rows]
         if np.any((last - start < self.traj_len - 1) & (keys >= 0)):

@@ -138,8 +138,8 @@ class SelfReference:
             self.query.reward_fn = fn
 
     def start_finetune(self, num_iterations: int) -> None:
-        """Finetuning: the module queries (and is trained) every episode, with a fresh optimiser
-        and anneal."""
+        """Finetuning: the module queries (and is trained) every episode; its learning rate
+        anneals over `num_iterations` (the module was built fresh, so was its optimiser)."""
         self.finetuning = True
         if self.query is not None:
             self.query.num_iterations = num_iterations
@@ -234,7 +234,9 @@ class SelfReference:
         return {
             "config": self.cfg.to_dict(),
             "query": self.query.policy.state_dict() if self.query is not None else None,
-            "memory": self.memory.state_dict(last=self.cfg.window),
+            # The window, plus the D − 1 states before it that its oldest keys' trajectories
+            # may start at (episode-end rule).
+            "memory": self.memory.state_dict(last=self.cfg.window + self.cfg.D - 1),
         }
 
     def load_snapshot(self, state: dict[str, Any]) -> None:

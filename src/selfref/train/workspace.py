@@ -25,6 +25,7 @@ from selfref.agents import DDPG, check_agent, make_agent
 from selfref.errors import ConfigError
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig
+from selfref.sr.memory import archive_size
 from selfref.sr.module import ppo_iterations
 from selfref.train.logger import Logger
 from selfref.utils import atomic_torch_save, atomic_write_text, pick_device, set_seed
@@ -200,7 +201,9 @@ class Workspace:
             sr_cfg=self.sr_cfg,
             # Every state a stored key id points to must stay readable while its transition
             # can be sampled (see selfref.sr.memory).
-            sr_archive=self.sr_cfg.window + cfg.replay.capacity + self.sr_cfg.D,
+            sr_archive=archive_size(
+                self.sr_cfg.window, cfg.replay.capacity, self.sr_cfg.D, self.env.max_episode_steps
+            ),
             seed=cfg.seed,
         )
         self.sr = self.agent.sr
@@ -225,7 +228,7 @@ class Workspace:
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
         if self.sr is not None and self.sr.uses_ids:
-            extra_specs["sr_keys"] = ((self.sr_cfg.k,), np.int64)
+            extra_specs["sr_keys"] = ((self.sr_cfg.k,), np.int32)  # ids < 2^31 states
         self.replay = ReplayBuffer(
             self.env.obs_dim,
             self.env.action_dim,

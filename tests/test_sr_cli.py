@@ -1,0 +1,266 @@
+"""Self-Reference through the training loop and the CLI: pretrain → finetune with `sr=on` for
+every method (and DDPG from scratch), run-directory names, snapshot checks, config errors on the
+command line, and bit-identical resume of an SR run."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from conftest import TINY, compose_cfg, run_cli
+
+from selfref.agents import METHODS
+from selfref.errors import ConfigError
+from selfref.train.workspace import Workspace, snapshot_path
+
+MAZE = "point_mass_maze"
+TASK = "point_mass_maze_reach_top_left"
+#: Tiny SR: episodes are 500 steps at action_repeat=2, so a 600-state window evicts in the
+#: second episode and a 128-step rollout fills mid-episode. Fewer PPO epochs/minibatches than
+#: CleanRL's keep the PPO updates from dominating the runtime.
+SR = [
+    "sr=on",
+    "sr.window=600",
+    "sr.ppo.num_steps=128",
+    "sr.ppo.update_epochs=2",
+    "sr.ppo.num_minibatches=4",
+    "sr.ref_dim=16",
+    "sr.heads=2",
+    "action_repeat=2",
+]
+PRE = ["domain=" + MAZE, "num_train_frames=2000", "snapshots=[1000]"]
+FIN = [
+    f"task={TASK}",
+    "num_train_frames=2000",
+    "snapshot_ts=1000",
+    "eval_every_frames=1000",
+    "num_eval_episodes=1",
+]
+NOISY = ("fps", "total_time")  # wall-clock columns of train.csv
+
+
+def timing_free(df: pd.DataFrame) -> pd.DataFrame:
+    cols = [
+        c
+        for c in df.columns
+        if c not in NOISY and not c.startswith("time/") and c != "sr/retrieval_ms"
+    ]
+    return df[cols]
+
+
+def check_pretrain_outputs(run: Path, name: str) -> None:
+    assert run.parent.name == f"{name}_sr"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["sr"] is True and summary["sr_mode"] == "query"
+    snap = torch.load(run / "snapshots/snapshot_1000.pt", weights_only=True)
+    assert snap["sr"]["enabled"] is True and snap["sr"]["window"] == 600
+    assert snap["state"]["sr"]["memory"]["total"] == 501  # one finished episode of 500 steps
+    train = pd.read_csv(run / "train.csv")
+    # Episode 0 queries with the module, episode 1 with the state: half of the episodes.
+    assert train["sr/query_episode_frac"].tolist() == [1.0, 0.5]
+    assert train["sr/memory_size"].tolist() == [501.0, 600.0]  # the window is full
+    assert "sr/ppo_lr" in train.columns and "sr/query_identity_loss" in train.columns
+
+
+def check_finetune_outputs(run: Path, name: str, pretrained: bool) -> dict:
+    assert run.parent.parent.name == f"{name}_sr"
+    result = json.loads((run / "result.json").read_text())
+    assert result["sr"] is True and result["sr_mode"] == "query"
+    assert math.isfinite(result["score"]) and result["finetune_frames"] == 2000
+    assert result["pretrain_frames"] == (1000 if pretrained else 0)
+    train = pd.read_csv(run / "train.csv")
+    assert train["sr/query_episode_frac"].tolist() == [1.0, 1.0]  # finetuning: every episode
+    # From a snapshot the memory starts with its 501 states; from scratch it starts empty.
+    assert train["sr/memory_size"].tolist() == [600.0 if pretrained else 501.0, 600.0]
+    assert pd.read_csv(run / "eval.csv")["frame"].tolist() == [0, 1000, 2000]
+    return result
+
+
+# ------------------------------------------------------------------- 13. smoke runs in-process
+@pytest.mark.parametrize("name", ["ddpg", *sorted(n for n in METHODS if n != "rnd")])
+def test_pretrain_then_finetune_with_sr(name, tmp_path):
+    """rnd runs through the real CLI below; the others in-process (same code path)."""
+    common = [f"agent={name}", f"root_dir={tmp_path}", *TINY, *SR]
+    if name != "ddpg":
+        pre = compose_cfg("pretrain", [*PRE, *common])
+        Workspace(pre, pre.run_dir).run()
+        check_pretrain_outputs(Path(pre.run_dir), name)
+    fin = compose_cfg("finetune", [*FIN, *common])
+    Workspace(fin, fin.run_dir).run()
+    check_finetune_outputs(Path(fin.run_dir), name, pretrained=name != "ddpg")
+
+
+def test_cli_pretrain_finetune_with_sr_and_snapshot_mismatches(tmp_path):
+    root = f"root_dir={tmp_path}"
+    out = run_cli("pretrain", "agent=rnd", *PRE, root, *TINY, *SR)
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "pretrain" / MAZE / "rnd_sr" / "seed0"
+    check_pretrain_outputs(run, "rnd")
+    out = run_cli("finetune", "agent=rnd", *FIN, root, *TINY, *SR)
+    assert out.returncode == 0, out.stderr
+    result = check_finetune_outputs(
+        tmp_path / "finetune" / TASK / "rnd_sr" / "pt1000" / "seed0", "rnd", pretrained=True
+    )
+    sr_snap = snapshot_path(tmp_path / "pretrain", MAZE, "rnd_sr", 0, 1000)
+    assert result["snapshot"] == str(sr_snap)
+
+    # An sr=off snapshot (a real one, pretrained in-process) cannot start an sr=on finetune.
+    off_root = tmp_path / "off"
+    pre = compose_cfg(
+        "pretrain",
+        [
+            "agent=rnd",
+            f"domain={MAZE}",
+            "num_train_frames=1000",
+            "snapshots=[1000]",
+            f"root_dir={off_root}",
+            "action_repeat=2",
+            *TINY,
+        ],
+    )
+    Workspace(pre, pre.run_dir).run()
+    off_snap = snapshot_path(off_root / "pretrain", MAZE, "rnd", 0, 1000)
+    assert off_snap.is_file()
+    bad_root = tmp_path / "bad"
+    out = run_cli(
+        "finetune", "agent=rnd", *FIN, f"snapshot={off_snap}", f"root_dir={bad_root}", *TINY, *SR
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("selfref: error:"), out.stderr
+    assert "pretrained with sr=off" in lines[0] and "finetune with sr=off" in lines[0]
+    assert not (bad_root / "finetune").exists()
+
+    # The other way round, and SR architecture keys that differ (checked before building).
+    def finetune_cfg(*extra: str):
+        return compose_cfg("finetune", ["agent=rnd", *FIN, f"root_dir={bad_root}", *TINY, *extra])
+
+    off = [o for o in SR if o != "sr=on"]
+    with pytest.raises(ConfigError, match=r"pretrained with sr=on; finetune with sr=on"):
+        Workspace(finetune_cfg(f"snapshot={sr_snap}", *off), bad_root / "x")
+    for key, saved, asked in (("k", 10, 5), ("D", 5, 3), ("mode", "query", "nn")):
+        with pytest.raises(ConfigError, match=rf"sr\.{key}={saved}, not sr\.{key}={asked}"):
+            Workspace(finetune_cfg(f"snapshot={sr_snap}", *SR, f"sr.{key}={asked}"), bad_root / "x")
+    assert not (bad_root / "x").exists()
+
+
+@pytest.mark.parametrize(
+    ("override", "pattern"),
+    [("sr.k=0", "sr.k=0 is invalid"), ("sr.backend=gpu", "unknown sr.backend 'gpu'")],
+)
+def test_cli_bad_sr_value_is_a_one_line_error(tmp_path, override, pattern):
+    out = run_cli("pretrain", "sr=on", override, f"root_dir={tmp_path}", *TINY)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("selfref: error:"), out.stderr
+    assert pattern in lines[0]
+    assert not any(tmp_path.iterdir())  # the run directory Hydra made is removed
+
+
+@pytest.mark.parametrize(
+    ("mode", "suffix"),
+    [("query", "_sr"), ("nn", "_sr-nn"), ("random", "_sr-random"), ("noise", "_sr-noise")],
+)
+def test_run_directories_are_named_by_sr_mode(tmp_path, mode, suffix):
+    pre = compose_cfg("pretrain", ["agent=rnd", f"root_dir={tmp_path}", "sr=on", f"sr.mode={mode}"])
+    assert Path(pre.run_dir) == tmp_path / "pretrain" / "walker" / f"rnd{suffix}" / "seed0"
+    fin = compose_cfg(
+        "finetune", ["agent=ddpg", f"root_dir={tmp_path}", "sr=on", f"sr.mode={mode}"]
+    )
+    assert Path(fin.run_dir).parts[-3:] == (f"ddpg{suffix}", "pt0", "seed0")
+    off = compose_cfg("pretrain", ["agent=rnd", f"root_dir={tmp_path}", f"sr.mode={mode}"])
+    assert Path(off.run_dir).parent.name == "rnd"  # sr off: no suffix, whatever the mode
+
+
+# -------------------------------------------------------------------------------- 14. resume
+RESUME = [
+    "agent=rnd",
+    f"domain={MAZE}",
+    "num_train_frames=3000",
+    "snapshots=[3000]",
+    "checkpoint_every_frames=1000",
+    "agent.rep_dim=16",
+    *TINY,
+    *SR,
+]
+
+
+class Crash(Exception):
+    pass
+
+
+def compare_sr_runs(a: Path, b: Path) -> None:
+    sa = torch.load(a / "snapshots/snapshot_3000.pt", weights_only=True)["state"]
+    sb = torch.load(b / "snapshots/snapshot_3000.pt", weights_only=True)["state"]
+    for part in ("actor", "critic"):
+        for k, v in sa[part].items():
+            assert torch.equal(v, sb[part][k]), f"{part}.{k} differs after resume"
+    for k, v in sa["sr"]["query"].items():
+        assert torch.equal(v, sb["sr"]["query"][k]), f"query policy {k} differs after resume"
+    for k in ("states", "ids", "episode_last", "traj_start"):
+        assert torch.equal(sa["sr"]["memory"][k], sb["sr"]["memory"][k]), k
+    ta, tb = (timing_free(pd.read_csv(r / "train.csv")) for r in (a, b))
+    assert ta["frame"].tolist() == [1000, 2000, 3000]
+    pd.testing.assert_frame_equal(ta, tb)
+
+
+def test_resume_with_sr_is_bit_identical(tmp_path, monkeypatch, capsys):
+    """A query-mode SR pretrain that dies right after its first checkpoint (episode 0 was a
+    query episode and left a partly filled PPO rollout; episode 1 queries with the state, 2 with
+    the module again) resumes to the same snapshot and logs as an uninterrupted run."""
+    ref = compose_cfg("pretrain", [*RESUME, f"root_dir={tmp_path / 'ref'}"])
+    Workspace(ref, ref.run_dir).run()
+
+    cfg = compose_cfg("pretrain", [*RESUME, f"root_dir={tmp_path / 'crashed'}"])
+    original = Workspace.save_checkpoint
+    rollout_filled: list[int] = []
+
+    def save_then_crash(self: Workspace) -> None:
+        original(self)
+        rollout_filled.append(self.sr.query.filled)
+        raise Crash
+
+    monkeypatch.setattr(Workspace, "save_checkpoint", save_then_crash)
+    with pytest.raises(Crash):
+        Workspace(cfg, cfg.run_dir).run()
+    monkeypatch.undo()
+    run = Path(cfg.run_dir)
+    assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
+    assert 0 < rollout_filled[0] < 128  # a partial rollout is in the checkpoint
+    capsys.readouterr()
+    Workspace(cfg, cfg.run_dir).run()
+    assert "resuming from" in capsys.readouterr().out
+    compare_sr_runs(Path(ref.run_dir), run)
+
+
+@pytest.mark.slow
+def test_resume_with_sr_after_kill_9(tmp_path):
+    """The same through the CLI with a real SIGKILL at a random point after a checkpoint."""
+    ref = compose_cfg("pretrain", [*RESUME, f"root_dir={tmp_path / 'ref'}"])
+    Workspace(ref, ref.run_dir).run()
+    root = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "selfref", "pretrain", *RESUME, f"root_dir={root}"]
+    run = root / "pretrain" / MAZE / "rnd_sr" / "seed0"
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "checkpoint.pt").exists():
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "resuming from" in out.stdout
+    compare_sr_runs(Path(ref.run_dir), run)
+    assert np.isfinite(pd.read_csv(run / "train.csv")["sr/memory_size"]).all()
