@@ -304,8 +304,12 @@ def drive_and_check_gathering(mode: str, archive: int | None = None) -> tuple[in
             (batch.extras["sr_keys"], batch.obs),
             (batch.next_extras["sr_keys"], batch.next_obs),
         ):
-            refs = sr.references(ids, len(ids)).numpy()
-            assert refs.shape == (len(ids), k * d, OBS)
+            tokens = sr.references(ids, len(ids)).numpy()
+            # Each token is [state, one-hot of its step index within the trajectory].
+            assert tokens.shape == (len(ids), k * d, OBS + d)
+            steps = np.tile(np.eye(d, dtype=np.float32), (k, 1))
+            assert (tokens[:, :, OBS:] == steps).all()
+            refs = tokens[:, :, :OBS]
             for row, key in zip(refs, obs[:, 0].tolist(), strict=True):
                 checked += 1
                 bad += int(not np.array_equal(row, expected[key]))

@@ -203,6 +203,7 @@ class DDPG:
         self.obs_dim, self.action_dim, self.hidden_dim = obs_dim, action_dim, hidden_dim
         self.sr = sr
         self.critic_aggregator_frozen = False
+        self._critic_ref_term: Tensor | None = None
         self.device = device
         self.method = method.to(device) if method is not None else None
         self.skill_dim = method.skill_dim if method is not None else 0
@@ -308,6 +309,9 @@ class DDPG:
             next_keys = self.sr.requery(batch.next_obs, batch.next_extras.get("skill"))
         else:
             keys, next_keys = batch.extras.get("sr_keys"), batch.next_extras.get("sr_keys")
+        if keys is not None and next_keys is not None:  # one gather for both
+            both = self.sr.references(torch.cat([keys, next_keys]), 2 * b)
+            return both[:b], both[b:]
         return self.sr.references(keys, b), self.sr.references(next_keys, b)
 
     def update_critic(
@@ -327,7 +331,10 @@ class DDPG:
                 self.critic_target(batch.next_obs, next_action, skill, next_refs).min(dim=0).values
             )
             target = reward + batch.discount * target_q
-        q = self.critic(batch.obs, batch.action, skill, refs)
+        ref_term = self.critic.reference(batch.obs, skill, refs)
+        q = self.critic(batch.obs, batch.action, skill, ref_term=ref_term)
+        if self.sr is not None and self.sr.cfg.reuse_critic_reference and ref_term is not None:
+            self._critic_ref_term = ref_term.detach()
         loss = F.mse_loss(q, target.unsqueeze(0).expand_as(q)) * q.shape[0]  # sum of the two
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -342,8 +349,13 @@ class DDPG:
         self, obs: Tensor, skill: Tensor | None, step: int, refs: Tensor | None = None
     ) -> dict[str, float]:
         action = noisy_action(self.actor(obs, skill, refs), self.stddev(step), self.stddev_clip)
-        with torch.no_grad():  # the critic's u is action-free: no gradient reaches the actor
-            ref_term = self.critic.reference(obs, skill, refs)
+        # The critic's u does not depend on the action, so no gradient reaches the actor through
+        # it: its contribution is a constant here. `sr.reuse_critic_reference` takes the one the
+        # critic update computed (before the critic's optimiser step) instead of recomputing it.
+        ref_term, self._critic_ref_term = self._critic_ref_term, None
+        if ref_term is None:
+            with torch.no_grad():
+                ref_term = self.critic.reference(obs, skill, refs)
         q = self.critic(obs, action, skill, ref_term=ref_term).min(dim=0).values
         loss = -q.mean()
         # Gradients for the actor only: autograd skips the critic's weight gradients entirely.

@@ -66,67 +66,72 @@ class Aggregator(nn.Module):
         self.out: nn.Module = nn.Linear(ref_dim, ref_dim) if out_proj else nn.Identity()
 
     def forward(self, x: Tensor, refs: Tensor) -> Tensor:
-        """x: (B, in_dim) attention-query input; refs: (B, k·D, obs_dim) → u: (B, U)."""
+        """x: (B, in_dim) attention-query input; refs: (B, k·D, obs_dim) retrieved states (or
+        `with_steps` tokens) → u: (B, U)."""
         if self.encoder == "linear":
-            u = self._linear_attention(x, refs)
+            mixed = self._attend(x, refs)
+            u = torch.einsum("bhe,hed->bhd", mixed, self._value_blocks()).flatten(1)
+            u = u + self.v_enc.bias  # type: ignore[operator]
         else:
-            u = self.token_attention(x, refs)
+            u = self.token_attention(x, refs[..., : self.obs_dim])
         return self.out(u)
 
-    def _attend(self, x: Tensor, refs: Tensor) -> tuple[Tensor, Tensor]:
-        """Linear path: per head, Σ_j α_hj s_j (B, H, obs) and β_h (B, H, D)."""
-        b, n, _ = refs.shape
-        h, dh, steps = self.heads, self.head_dim, self.traj_len
-        k_enc: nn.Linear = self.k_enc  # type: ignore[assignment]
-        wk = k_enc.weight.view(h, dh, self.obs_dim)
-        t = self.time.view(steps, h, dh)
-        q = self.q_enc(x).view(b, h, dh) * (1.0 / math.sqrt(dh))
-        qk = torch.einsum("bhd,hdo->bho", q, wk)  # W_kᵀ q per head: (B, H, obs)
-        scores = torch.bmm(qk, refs.transpose(1, 2))  # (B, H, N)
-        time_scores = torch.einsum("bhd,thd->bht", q, t)  # (B, H, D)
-        scores = (scores.view(b, h, -1, steps) + time_scores.unsqueeze(2)).view(b, h, n)
-        alpha = torch.softmax(scores, dim=-1)
-        mixed = torch.bmm(alpha, refs)  # Σ α s: (B, H, obs)
-        per_step = alpha.view(b, h, -1, steps).sum(dim=2)  # β: (B, H, D)
-        return mixed, per_step
+    def _tokens(self, refs: Tensor) -> Tensor:
+        if refs.shape[-1] == self.obs_dim + self.traj_len:
+            return refs
+        return with_steps(refs, self.traj_len)
 
-    def _linear_attention(self, x: Tensor, refs: Tensor) -> Tensor:
-        b = refs.shape[0]
-        h, dh, steps = self.heads, self.head_dim, self.traj_len
-        v_enc: nn.Linear = self.v_enc  # type: ignore[assignment]
-        mixed, per_step = self._attend(x, refs)
-        u = (
-            torch.einsum("bho,hdo->bhd", mixed, v_enc.weight.view(h, dh, self.obs_dim))
-            + v_enc.bias.view(h, dh)
-            + torch.einsum("bht,thd->bhd", per_step, self.time.view(steps, h, dh))
+    def _attend(self, x: Tensor, refs: Tensor) -> Tensor:
+        """Linear path: per head, Σ_j α_hj [s_j, onehot(t_j)] = [Σ α s, β]: (B, H, obs + D).
+
+        Scores are q_h · (W_{k,h} s_j + T_{h,t_j}) = (W_{k,h}ᵀ q_h, T_h q_h) · [s_j, onehot(t_j)],
+        so one batched matmul over the step-augmented tokens gives them, and one more gives
+        the attention-weighted states and the attention mass of each step index."""
+        tokens = self._tokens(refs)
+        b = tokens.shape[0]
+        h, dh = self.heads, self.head_dim
+        k_enc: nn.Linear = self.k_enc  # type: ignore[assignment]
+        # [W_{k,h}ᵀ | T_hᵀ] per head: (H, dh, obs + D)
+        keys = torch.cat(
+            [k_enc.weight.view(h, dh, self.obs_dim), self.time.view(-1, h, dh).permute(1, 2, 0)],
+            dim=2,
         )
-        return u.reshape(b, self.ref_dim)
+        q = self.q_enc(x).view(b, h, dh) * (1.0 / math.sqrt(dh))
+        qk = torch.einsum("bhd,hde->bhe", q, keys)  # (B, H, obs + D)
+        alpha = torch.softmax(torch.bmm(qk, tokens.transpose(1, 2)), dim=-1)  # (B, H, N)
+        return torch.bmm(alpha, tokens)
+
+    def _value_blocks(self) -> Tensor:
+        """[W_{v,h}ᵀ ; T_h] per head: (H, obs + D, dh), so that z_h = [Σ α s, β]_h @ block + b_v."""
+        h, dh = self.heads, self.head_dim
+        v_enc: nn.Linear = self.v_enc  # type: ignore[assignment]
+        wv = v_enc.weight.view(h, dh, self.obs_dim).transpose(1, 2)  # (H, obs, dh)
+        t = self.time.view(self.traj_len, h, dh).transpose(0, 1)  # (H, D, dh)
+        return torch.cat([wv, t], dim=1)
 
     def project(self, x: Tensor, refs: Tensor, weight: Tensor) -> Tensor:
         """u @ weight, the reference vector's contribution to the layer that consumes it, for
         weight (U, out) → (B, out) or (n, U, out) → (n, B, out), without forming u.
 
-        u is linear in [Σα s, β] (per head), so u @ W = [Σα s, β] @ (G W) + c, where G stacks
-        the heads' value and time blocks (through the output projection): one (H·(obs+D))-wide
-        GEMM per sample instead of two U-wide ones. Same function and parameters as
-        `forward(x, refs) @ weight`, so the same gradients."""
+        u is linear in [Σα s, β] (per head), so u @ W = [Σα s, β] @ A + c with A assembled
+        from the value encoder, the time embedding, the output projection and W: one
+        (H·(obs+D))-wide matmul per sample instead of two U-wide ones. Same function and
+        parameters as `forward(x, refs) @ weight`, hence the same gradients."""
         if self.encoder != "linear" or refs.shape[0] < 64:
-            # Few rows (acting): assembling the combined matrix would cost more than forming u.
+            # Few rows (acting): assembling A would cost more than forming u.
             return self.forward(x, refs) @ weight
-        b = refs.shape[0]
         h, dh = self.heads, self.head_dim
-        v_enc: nn.Linear = self.v_enc  # type: ignore[assignment]
-        mixed, per_step = self._attend(x, refs)
-        feats = torch.cat([mixed.reshape(b, -1), per_step.reshape(b, -1)], dim=1)
-        wv = v_enc.weight.view(h, dh, self.obs_dim).transpose(1, 2)  # (H, obs, dh)
-        t = self.time.view(self.traj_len, h, dh).transpose(0, 1)  # (H, D, dh)
-        g = torch.cat([torch.block_diag(*wv.unbind(0)), torch.block_diag(*t.unbind(0))])
-        bias: Tensor = v_enc.bias  # (U,): u = z W_oᵀ + b_o with z = feats G + b_v
+        mixed = self._attend(x, refs)
+        blocks = self._value_blocks()  # (H, obs + D, dh)
+        bias: Tensor = self.v_enc.bias  # type: ignore[assignment]
         if isinstance(self.out, nn.Linear):
-            g = g @ self.out.weight.T
-            bias = bias @ self.out.weight.T + self.out.bias
-        out = feats @ (g @ weight)
-        return out + (bias @ weight).unsqueeze(-2)
+            wo = self.out.weight.T.reshape(h, dh, self.ref_dim)  # W_oᵀ's rows per head
+            a = (blocks @ wo).flatten(0, 1) @ weight  # (…, H·(obs + D), out)
+            const = (bias @ self.out.weight.T + self.out.bias) @ weight
+        else:
+            a = (blocks @ weight.unflatten(-2, (h, dh))).flatten(-3, -2)
+            const = bias @ weight
+        return mixed.flatten(1) @ a + const.unsqueeze(-2)
 
     def token_attention(self, x: Tensor, refs: Tensor) -> Tensor:
         """Attention over materialised tokens (the textbook computation, before `out`)."""
@@ -138,3 +143,13 @@ class Aggregator(nn.Module):
         q = self.q_enc(x).view(b, h, 1, dh)
         u = F.scaled_dot_product_attention(q, keys, values)  # (B, H, 1, dh)
         return u.reshape(b, self.ref_dim)
+
+
+def with_steps(refs: Tensor, traj_len: int) -> Tensor:
+    """(B, k·D, obs) retrieved states → tokens [s_j, onehot(t_j)]: (B, k·D, obs + D), with t_j the
+    state's step index within its trajectory. Built once per batch and shared by the actor's,
+    the critic's and the target critic's aggregators."""
+    b, n, _ = refs.shape
+    steps = torch.eye(traj_len, dtype=refs.dtype, device=refs.device)
+    steps = steps.repeat(n // traj_len, 1).expand(b, -1, -1)
+    return torch.cat([refs, steps], dim=-1)

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from selfref.errors import ConfigError
 from selfref.replay import Batch
-from selfref.sr.aggregate import ENCODERS
+from selfref.sr.aggregate import ENCODERS, with_steps
 from selfref.sr.memory import BACKENDS, ReferenceMemory
 from selfref.sr.query import PPOConfig, QueryModule
 
@@ -43,6 +43,9 @@ class SRConfig:
     backend: str = "auto"  # auto | faiss | torch
     requery: bool = False  # re-run query + search on each minibatch instead of stored ids
     freeze_critic_aggregator: bool = True  # in finetuning (paper, appendix)
+    # The actor update takes the critic's (action-free) reference term from the critic update
+    # of the same step instead of recomputing it after the critic's optimiser step.
+    reuse_critic_reference: bool = True
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     @classmethod
@@ -207,12 +210,13 @@ class SelfReference:
 
     # ------------------------------------------------------------------------------- updates
     def references(self, ids: Tensor | None, batch_size: int) -> Tensor:
-        """What the aggregators attend to for stored ids: (B, k·D, obs_dim) states; in the
-        `noise` ablation the reference vector itself, N(0, 1) of shape (B, U)."""
+        """What the aggregators attend to for stored ids: the k·D retrieved states with their
+        step index one-hot, (B, k·D, obs_dim + D) (`with_steps`); in the `noise` ablation the
+        reference vector itself, N(0, 1) of shape (B, U)."""
         if not self.uses_ids:
             return torch.randn(batch_size, self.cfg.ref_dim, device=self.device)
         assert ids is not None
-        return self.memory.trajectories_t(ids)
+        return with_steps(self.memory.trajectories_t(ids), self.D)
 
     def requery(self, obs: Tensor, skill: Tensor | None) -> Tensor:
         """`sr.requery`: search again for minibatch states with today's query module."""
