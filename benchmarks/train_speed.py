@@ -108,19 +108,28 @@ def main() -> None:
     parser.add_argument("--matmul-precision", default="highest")
     parser.add_argument("--sr", nargs="+", default=["off"], choices=["off", "on"])
     parser.add_argument("--sr-prefill", type=int, default=100_000)
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="repeat all runs, interleaved; report medians"
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/train_speed.json"))
     args = parser.parse_args()
 
     rows = []
-    combos = ((a, d, sr) for a in args.agents for d in args.domains for sr in args.sr)
-    for agent, domain, sr in combos:
-        m = loop_timings(
-            agent,
-            domain,
-            args.episodes,
-            [f"matmul_precision={args.matmul_precision}", f"sr={sr}"],
-            prefill=args.sr_prefill if sr == "on" else 0,
-        )
+    combos = [(a, d, sr) for a in args.agents for d in args.domains for sr in args.sr]
+    measured: dict[tuple[str, str, str], list[dict]] = {c: [] for c in combos}
+    for _ in range(args.rounds):  # interleaved, so a noisy neighbour hits every variant alike
+        for agent, domain, sr in combos:
+            measured[(agent, domain, sr)].append(
+                loop_timings(
+                    agent,
+                    domain,
+                    args.episodes,
+                    [f"matmul_precision={args.matmul_precision}", f"sr={sr}"],
+                    prefill=args.sr_prefill if sr == "on" else 0,
+                )
+            )
+    for (agent, domain, sr), runs in measured.items():
+        m = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
         floor = m["env_step_ms"] + m["update_ms"] / m["update_every"]
         frame = 1e3 / m["fps"]
         rows.append(

@@ -229,6 +229,10 @@ def test_states_of_the_current_episode_are_never_returned(mode):
 
 
 # ------------------------------------------------------------------------ 4. window, archive
+def episode_of_last(spans: list[tuple[int, int]], key: int) -> bool:
+    return any(last == key for _, last in spans)
+
+
 def test_window_eviction_readable_and_archive():
     window, archive, d = 20, 50, 2
     mem = ReferenceMemory(2, window=window, archive=archive, traj_len=d, backend="torch")
@@ -242,9 +246,11 @@ def test_window_eviction_readable_and_archive():
         assert sorted(row.tolist()) == list(range(total - window, total))
     ids, _ = mem.search(rng.standard_normal((6, 2)).astype(np.float32), window + 5)
     assert ((ids == -1).sum(axis=1) == 5).all() and (ids[ids >= 0] >= total - window).all()
-    # readable: −1, or inside the archive [total − archive, total).
+    # readable: −1, or a key inside the archive [total − archive, total) with its trajectory.
     assert mem.readable(np.array([-1, -1]))
-    assert mem.readable(np.arange(total - archive, total))
+    assert mem.readable(np.arange(total - archive + d - 1, total))
+    oldest = total - archive  # 41: the last state of episode 35-41, its trajectory is 40, 41
+    assert episode_of_last(spans, oldest) and not mem.readable(np.array([oldest]))
     assert not mem.readable(np.array([total - archive - 1]))
     assert not mem.readable(np.array([total]))
     assert not mem.readable(np.array([[total - 1, total - archive - 1]]))

@@ -46,6 +46,8 @@ FIN = [
     "eval_every_frames=1000",
     "num_eval_episodes=1",
 ]
+#: The run-name suffix these settings give: the mode, then every changed setting in field order.
+TAG = "_sr-window600-ref_dim16-heads2-ppo.num_steps128-ppo.num_minibatches4-ppo.update_epochs2"
 NOISY = ("fps", "total_time")  # wall-clock columns of train.csv
 
 
@@ -59,7 +61,7 @@ def timing_free(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def check_pretrain_outputs(run: Path, name: str) -> None:
-    assert run.parent.name == f"{name}_sr"
+    assert run.parent.name == f"{name}{TAG}"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["sr"] is True and summary["sr_mode"] == "query"
     snap = torch.load(run / "snapshots/snapshot_1000.pt", weights_only=True)
@@ -73,7 +75,7 @@ def check_pretrain_outputs(run: Path, name: str) -> None:
 
 
 def check_finetune_outputs(run: Path, name: str, pretrained: bool) -> dict:
-    assert run.parent.parent.name == f"{name}_sr"
+    assert run.parent.parent.name == f"{name}{TAG}"
     result = json.loads((run / "result.json").read_text())
     assert result["sr"] is True and result["sr_mode"] == "query"
     assert math.isfinite(result["score"]) and result["finetune_frames"] == 2000
@@ -104,14 +106,14 @@ def test_cli_pretrain_finetune_with_sr_and_snapshot_mismatches(tmp_path):
     root = f"root_dir={tmp_path}"
     out = run_cli("pretrain", "agent=rnd", *PRE, root, *TINY, *SR)
     assert out.returncode == 0, out.stderr
-    run = tmp_path / "pretrain" / MAZE / "rnd_sr" / "seed0"
+    run = tmp_path / "pretrain" / MAZE / f"rnd{TAG}" / "seed0"
     check_pretrain_outputs(run, "rnd")
     out = run_cli("finetune", "agent=rnd", *FIN, root, *TINY, *SR)
     assert out.returncode == 0, out.stderr
     result = check_finetune_outputs(
-        tmp_path / "finetune" / TASK / "rnd_sr" / "pt1000" / "seed0", "rnd", pretrained=True
+        tmp_path / "finetune" / TASK / f"rnd{TAG}" / "pt1000" / "seed0", "rnd", pretrained=True
     )
-    sr_snap = snapshot_path(tmp_path / "pretrain", MAZE, "rnd_sr", 0, 1000)
+    sr_snap = snapshot_path(tmp_path / "pretrain", MAZE, f"rnd{TAG}", 0, 1000)
     assert result["snapshot"] == str(sr_snap)
 
     # An sr=off snapshot (a real one, pretrained in-process) cannot start an sr=on finetune.
@@ -182,6 +184,20 @@ def test_run_directories_are_named_by_sr_mode(tmp_path, mode, suffix):
     assert Path(off.run_dir).parent.name == "rnd"  # sr off: no suffix, whatever the mode
 
 
+@pytest.mark.parametrize(
+    ("overrides", "name"),
+    [
+        (["sr.k=5"], "rnd_sr-k5"),
+        (["sr.mode=nn", "sr.k=5", "sr.D=3"], "rnd_sr-nn-k5-D3"),
+        (["sr.backend=faiss"], "rnd_sr"),  # speed only: same directory
+        (["sr.ppo.identity_coef=0.0"], "rnd_sr-ppo.identity_coef0.0"),
+    ],
+)
+def test_ablations_get_their_own_run_directories(tmp_path, overrides, name):
+    cfg = compose_cfg("pretrain", ["agent=rnd", f"root_dir={tmp_path}", "sr=on", *overrides])
+    assert Path(cfg.run_dir).parent.name == name
+
+
 # -------------------------------------------------------------------------------- 14. resume
 RESUME = [
     "agent=rnd",
@@ -250,7 +266,7 @@ def test_resume_with_sr_after_kill_9(tmp_path):
     Workspace(ref, ref.run_dir).run()
     root = tmp_path / "killed"
     cmd = [sys.executable, "-m", "selfref", "pretrain", *RESUME, f"root_dir={root}"]
-    run = root / "pretrain" / MAZE / "rnd_sr" / "seed0"
+    run = root / "pretrain" / MAZE / f"rnd{TAG}" / "seed0"
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not (run / "checkpoint.pt").exists():

@@ -27,10 +27,14 @@ OmegaConf.register_new_resolver(
 )
 
 
-def _run_name(agent: str, enabled: bool, mode: str) -> str:
+def _run_name(agent: str, sr: DictConfig) -> str:
+    """`<agent>`, or with Self-Reference `<agent>_sr[-<mode>][-<setting><value>…]`."""
     from selfref.sr import SRConfig
 
-    return agent + SRConfig(enabled=bool(enabled), mode=mode).tag
+    try:
+        return agent + SRConfig.from_dict(OmegaConf.to_container(sr)).tag  # type: ignore[arg-type]
+    except (ConfigError, TypeError):
+        return agent + "_sr-invalid"  # the workspace refuses the run with the precise error
 
 
 OmegaConf.register_new_resolver("run_name", _run_name, replace=True)

@@ -263,7 +263,7 @@ class DDPG:
             refs = None
             if self.sr is not None:
                 keys = None if sr_keys is None else torch.as_tensor(sr_keys)[None]
-                refs = self.sr.references(keys, 1)
+                refs = self.sr.references(keys, 1, evaluating=eval_mode)
             mu = self.actor(obs_t, skill, refs)
             action = mu if eval_mode else noisy_action(mu, self.stddev(step), None)
         return action[0].cpu().numpy()

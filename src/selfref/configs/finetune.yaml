@@ -17,14 +17,14 @@ num_train_frames: 100010
 eval_every_frames: 10000
 num_eval_episodes: 10
 snapshots: []
-run_dir: ${root_dir}/finetune/${task}/${run_name:${agent.name},${sr.enabled},${sr.mode}}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
+run_dir: ${root_dir}/finetune/${task}/${run_name:${agent.name},${sr}}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
 
 hydra:
   run:
     dir: ${run_dir}
   sweep:
     dir: ${root_dir}
-    subdir: finetune/${task}/${run_name:${agent.name},${sr.enabled},${sr.mode}}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
+    subdir: finetune/${task}/${run_name:${agent.name},${sr}}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
   job:
     name: finetune
     chdir: false

@@ -11,14 +11,14 @@ phase: pretrain
 domain: walker
 num_train_frames: 2000010
 snapshots: [100000, 500000, 1000000, 2000000]
-run_dir: ${root_dir}/pretrain/${domain}/${run_name:${agent.name},${sr.enabled},${sr.mode}}/seed${seed}
+run_dir: ${root_dir}/pretrain/${domain}/${run_name:${agent.name},${sr}}/seed${seed}
 
 hydra:
   run:
     dir: ${run_dir}
   sweep:
     dir: ${root_dir}
-    subdir: pretrain/${domain}/${run_name:${agent.name},${sr.enabled},${sr.mode}}/seed${seed}
+    subdir: pretrain/${domain}/${run_name:${agent.name},${sr}}/seed${seed}
   job:
     name: pretrain
     chdir: false

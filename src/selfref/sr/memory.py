@@ -245,10 +245,13 @@ class ReferenceMemory:
         return np.where(ids >= 0, ids % self.capacity, self.sentinel)
 
     def readable(self, ids: np.ndarray) -> bool:
-        """Whether every id is −1 or still in the archive."""
+        """Whether every key id is −1 or still in the archive, with its whole trajectory."""
         ids = np.asarray(ids)
         live = ids[ids >= 0]
-        return bool(np.all((live < self.total) & (live >= self.total - self.capacity)))
+        oldest = self.total - self.capacity
+        if not np.all((live < self.total) & (live >= oldest)):
+            return False
+        return bool(np.all(self.traj_start[live % self.capacity] >= oldest))
 
     def trajectory_ids(self, ids: np.ndarray) -> np.ndarray:
         """(…, k) key ids → (…, k, D) ids of their trajectories (−1 stays −1)."""
@@ -319,6 +322,9 @@ class ReferenceMemory:
         self._refresh_mirror()
         self._sync_device()
         self.backend.reset()
-        self.searchable = min(self.window, n)
+        # A partial history (a snapshot's window) starts D − 1 states before its oldest key
+        # whose trajectory it holds; with a larger window than the saved one, stay within it.
+        complete = n == 0 or ids[0] == 0
+        self.searchable = min(self.window, n if complete else max(n - (self.traj_len - 1), 0))
         if self.searchable:
             self.backend.append(normalise(self.states[rows[-self.searchable :]]), 0)

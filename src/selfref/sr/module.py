@@ -98,10 +98,24 @@ class SRConfig:
 
     @property
     def tag(self) -> str:
-        """Suffix of run directory names: '' (off), '_sr', '_sr-nn', …"""
+        """Suffix of run directory names: '' (off), '_sr', '_sr-nn', '_sr-nn-k5-D3', …: the mode
+        and every setting that changes results and differs from the default, so that runs of
+        different ablations never share a directory (the backend only changes speed)."""
         if not self.enabled:
             return ""
-        return "_sr" if self.mode == "query" else f"_sr-{self.mode}"
+        default = SRConfig(enabled=True)
+        parts = [] if self.mode == "query" else [self.mode]
+        for f in fields(self):
+            if f.name in ("enabled", "mode", "backend", "ppo"):
+                continue
+            value = getattr(self, f.name)
+            if value != getattr(default, f.name):
+                parts.append(f"{f.name}{value}")
+        for f in fields(self.ppo):
+            value = getattr(self.ppo, f.name)
+            if value != getattr(default.ppo, f.name):
+                parts.append(f"ppo.{f.name}{value}")
+        return "_sr" + "".join(f"-{p}" for p in parts)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -124,6 +138,10 @@ class SelfReference:
         if cfg.mode == "query":
             self.query = QueryModule(obs_dim + skill_dim, obs_dim, device, cfg.ppo)
         self.rng = np.random.default_rng(seed + 77_777)
+        # Evaluation draws (random keys, noise vectors) from generators of their own, so that
+        # how often a run evaluates does not change its training.
+        self.eval_rng = np.random.default_rng(seed + 88_888)
+        self.eval_gen = torch.Generator().manual_seed(seed + 99_999)
         self.finetuning = False
         self.query_episode = False  # whether the current episode queries with the module
         self.episodes = 0
@@ -176,7 +194,7 @@ class SelfReference:
             metrics.update(self.query.update_if_full(x))  # type: ignore[union-attr]
         t0 = time.perf_counter()
         if self.cfg.mode == "random":
-            ids = self.memory.random_ids(1, self.k, self.rng)[0]
+            ids = self.memory.random_ids(1, self.k, self.rng if store else self.eval_rng)[0]
         else:
             query = obs
             if learned:
@@ -209,12 +227,14 @@ class SelfReference:
         }
 
     # ------------------------------------------------------------------------------- updates
-    def references(self, ids: Tensor | None, batch_size: int) -> Tensor:
+    def references(self, ids: Tensor | None, batch_size: int, evaluating: bool = False) -> Tensor:
         """What the aggregators attend to for stored ids: the k·D retrieved states with their
         step index one-hot, (B, k·D, obs_dim + D) (`with_steps`); in the `noise` ablation the
         reference vector itself, N(0, 1) of shape (B, U)."""
         if not self.uses_ids:
-            return torch.randn(batch_size, self.cfg.ref_dim, device=self.device)
+            gen = self.eval_gen if evaluating else None
+            noise = torch.randn(batch_size, self.cfg.ref_dim, generator=gen)
+            return noise.to(self.device)
         assert ids is not None
         return with_steps(self.memory.trajectories_t(ids), self.D)
 
@@ -253,6 +273,8 @@ class SelfReference:
             "query": self.query.state_dict() if self.query is not None else None,
             "memory": self.memory.state_dict(),
             "rng": self.rng.bit_generator.state,
+            "eval_rng": self.eval_rng.bit_generator.state,
+            "eval_gen": self.eval_gen.get_state(),
             "episodes": self.episodes,
             "query_episodes": self.query_episodes,
         }
@@ -262,6 +284,8 @@ class SelfReference:
             self.query.load_state_dict(state["query"])
         self.memory.load_state_dict(state["memory"])
         self.rng.bit_generator.state = state["rng"]
+        self.eval_rng.bit_generator.state = state["eval_rng"]
+        self.eval_gen.set_state(state["eval_gen"])
         self.episodes, self.query_episodes = state["episodes"], state["query_episodes"]
 
 

@@ -293,6 +293,7 @@ class Workspace:
                     "torch": torch.get_rng_state(),
                     "numpy": np.random.get_state(legacy=False),
                     "python": random.getstate(),
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
                     "env": self.env.get_rng_state(),
                     "eval_env": self.eval_env.get_rng_state(),
                 },
@@ -301,11 +302,14 @@ class Workspace:
         )
 
     def load_checkpoint(self, path: Path) -> None:
-        ckpt = torch.load(path, map_location=self.device, weights_only=False)
+        # On CPU: RNG states and numpy-backed state must be CPU tensors; modules and optimisers
+        # move what they load to their own device.
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ConfigError(f"{path} is not a selfref checkpoint")
         old: dict[str, Any] = ckpt["config"]
         new: dict[str, Any] = OmegaConf.to_container(self.cfg, resolve=True)  # type: ignore[assignment]
+        old.setdefault("sr", new["sr"] if not self.sr_cfg.enabled else None)  # pre-SR checkpoints
         changed = [
             k
             for k in ("phase", "agent", "domain", "task", "seed", "ddpg", "sr")
@@ -326,6 +330,8 @@ class Workspace:
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
         random.setstate(rng["python"])
+        if rng.get("cuda") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
         self.env.set_rng_state(rng["env"])
         self.eval_env.set_rng_state(rng["eval_env"])
 
