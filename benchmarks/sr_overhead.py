@@ -152,7 +152,7 @@ def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
     assert agent.sr is not None
     mem = agent.sr.memory
     fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
-    archive = mem.states.nbytes + mem.traj_start.nbytes + mem.episode_last.nbytes
+    archive = mem.table.nbytes + mem.traj_start.nbytes + mem.episode_last.nbytes
     index = cfg.window * obs_dim * 4  # the window's normalised keys in the backend
     mb = 1 / 2**20
     return {

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from selfref.errors import ConfigError
 from selfref.replay import Batch
-from selfref.sr.aggregate import ENCODERS, with_steps
+from selfref.sr.aggregate import ENCODERS
 from selfref.sr.memory import BACKENDS, ReferenceMemory
 from selfref.sr.query import PPOConfig, QueryModule
 
@@ -236,7 +236,7 @@ class SelfReference:
             noise = torch.randn(batch_size, self.cfg.ref_dim, generator=gen)
             return noise.to(self.device)
         assert ids is not None
-        return with_steps(self.memory.trajectories_t(ids), self.D)
+        return self.memory.tokens_t(ids)
 
     def requery(self, obs: Tensor, skill: Tensor | None) -> Tensor:
         """`sr.requery`: search again for minibatch states with today's query module."""
