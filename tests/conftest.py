@@ -13,6 +13,9 @@ from hydra import compose, initialize_config_dir
 
 from selfref.cli import CONFIG_PATH
 
+# Plain asserts in the shared test helpers get pytest's detailed failure messages too.
+pytest.register_assert_rewrite("helpers")
+
 # Unit tests use tiny tensors: extra intra-op threads only add synchronisation (and on a shared
 # 2-core machine, oversubscription).
 torch.set_num_threads(1)

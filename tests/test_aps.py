@@ -3,11 +3,18 @@ schedule, and the finetuning regression (a known w recovered, fitted once, at th
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import pytest
 import torch
+from helpers import (
+    assert_backbone_updates_lower_the_loss,
+    assert_intrinsic_reward,
+    brute_entropy,
+    flat,
+    random_batch,
+    restore_into,
+    skill_change_steps,
+)
 
 from selfref.agents.aps import APS
 from selfref.agents.ddpg import DDPG
@@ -22,37 +29,12 @@ def unit_rows(n: int, g: torch.Generator) -> torch.Tensor:
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    task = unit_rows(B, g)
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-        extras={"skill": task},
-        next_extras={"skill": task},
-    )
+    return random_batch(OBS, ACT, B, seed, skill=lambda g: unit_rows(B, g))
 
 
 def make(**kw) -> APS:
     torch.manual_seed(0)
     return APS(OBS, ACT, hidden_dim=32, **kw)
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
-
-
-def brute_entropy(rep: np.ndarray, k: int, clip: float, eps: float = 1e-4) -> np.ndarray:
-    """APT by loops: k smallest distances (self included) over their running mean after one
-    batch (prior mean 0 with weight eps), minus clip, floored at 0, averaged, log(1 + ·)."""
-    n = len(rep)
-    dists = np.array(
-        [sorted(np.linalg.norm(rep[i] - rep[j]) for j in range(n))[:k] for i in range(n)]
-    )
-    mean = dists.sum() / (eps + dists.size)
-    return np.log(1.0 + np.maximum(dists / mean - clip, 0.0).mean(axis=1, keepdims=True))
 
 
 def test_reward_is_entropy_of_raw_features_plus_task_dot_normalised_features():
@@ -63,8 +45,7 @@ def test_reward_is_entropy_of_raw_features_plus_task_dot_normalised_features():
     sf = (w * rep / np.linalg.norm(rep, axis=1, keepdims=True)).sum(axis=1, keepdims=True)
     expected = brute_entropy(rep, k=12, clip=1e-4) + sf
     reward, metrics = aps.update_and_reward(b, step=0)
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all()
-    assert not reward.requires_grad
+    assert_intrinsic_reward(reward, B)
     np.testing.assert_allclose(reward.numpy(), expected, rtol=1e-4, atol=1e-5)
     # The loss: −mean w·φ(s′)/‖φ(s′)‖, before the step.
     assert metrics["intr/aps_loss"] == pytest.approx(-sf.mean(), rel=1e-4)
@@ -75,12 +56,7 @@ def test_update_aligns_features_with_task_and_leaves_critic_disjoint():
     aps = make()
     ag = DDPG(OBS, ACT, torch.device("cpu"), method=aps, hidden_dim=32)
     assert ag.skill_dim == SF and ag.actor.trunk[0].in_features == OBS + SF
-    before, b = flat(aps), batch()
-    losses = [ag.update(b, step=10, reward_free=True)["intr/aps_loss"] for _ in range(20)]
-    assert not torch.equal(before, flat(aps))
-    assert losses[-1] < losses[0]
-    assert not set(map(id, ag.critic.parameters())) & set(map(id, aps.parameters()))
-    assert not aps.compute_reward(b).requires_grad
+    assert_backbone_updates_lower_the_loss(ag, aps, batch(), "intr/aps_loss", updates=20)
 
 
 def test_task_is_a_unit_vector_resampled_exactly_every_5_steps():
@@ -88,13 +64,11 @@ def test_task_is_a_unit_vector_resampled_exactly_every_5_steps():
     aps = make()
     meta = aps.init_meta()
     assert meta["skill"].shape == (SF,) and meta["skill"].dtype == np.float32
-    changed = []
-    for step in range(1, 31):
-        new = aps.update_meta(meta, step, None)  # type: ignore[arg-type]
-        changed.append(not np.array_equal(new["skill"], meta["skill"]))
-        assert np.linalg.norm(new["skill"]) == pytest.approx(1.0, rel=1e-5)
-        meta = new
-    assert [s for s, c in zip(range(1, 31), changed, strict=True) if c] == [5, 10, 15, 20, 25, 30]
+
+    def unit(skill: np.ndarray) -> None:
+        assert np.linalg.norm(skill) == pytest.approx(1.0, rel=1e-5)
+
+    assert skill_change_steps(aps, meta, 30, unit) == [5, 10, 15, 20, 25, 30]
 
 
 def test_fit_task_recovers_a_known_w_from_noisy_linear_rewards():
@@ -160,8 +134,7 @@ def test_state_round_trip_keeps_the_fit_and_resume_does_not_refit():
     run_finetune(aps, 3, total=20)
     for _ in range(2):
         aps.update(batch(), 0)
-    other = make(num_init_steps=5)
-    other.load_full_state_dict(copy.deepcopy(aps.full_state_dict()))
+    other = restore_into(aps, make(num_init_steps=5))
     assert bool(other.fitted) and int(other.start_row) == int(aps.start_row)
     torch.testing.assert_close(other.task, aps.task)
     other.start_finetune(3)  # a resume
@@ -176,4 +149,4 @@ def test_state_round_trip_keeps_the_fit_and_resume_does_not_refit():
 def test_works_at_hidden_1024():
     aps = APS(OBS, ACT, hidden_dim=1024)
     reward, _ = aps.update_and_reward(batch(), 0)
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all()
+    assert_intrinsic_reward(reward, B, detached=False)

@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
-import copy
 import math
 
 import pytest
 import torch
+from helpers import (
+    assert_continue_alike,
+    assert_critic_step_leaves_method_grads,
+    assert_intrinsic_reward,
+    assert_shares_no_parameters,
+    flat,
+    normal_batch,
+    random_batch,
+    restore_into,
+)
 
 from selfref.agents.apt import APT
 from selfref.agents.ddpg import DDPG
@@ -18,18 +27,7 @@ EPS = 1e-4  # RunningMeanStd's prior count
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-    )
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
+    return random_batch(OBS, ACT, B, seed)
 
 
 def phi(apt: APT, x: torch.Tensor) -> torch.Tensor:
@@ -70,8 +68,7 @@ def test_icm_reward_is_knn_entropy_of_the_learned_next_state_representation():
     for b in batches:
         reps.append(phi(apt, b.next_obs))  # the reward uses the pre-update φ
         reward, metrics = apt.update_and_reward(b, step=0)
-        assert reward.shape == (B, 1) and torch.isfinite(reward).all()
-        assert not reward.requires_grad
+        assert_intrinsic_reward(reward, B)
         got.append(reward)
     for g, want in zip(got, brute_entropy(reps, K), strict=True):
         torch.testing.assert_close(g.double(), want, atol=2e-4, rtol=1e-5)
@@ -110,14 +107,12 @@ def test_backbone_update_keeps_apt_and_critic_apart():
     torch.manual_seed(0)
     apt = APT(OBS, ACT, hidden_dim=H, rep_dim=REP)
     ag = DDPG(OBS, ACT, torch.device("cpu"), method=apt, hidden_dim=H)
-    assert not set(map(id, ag.critic.parameters())) & set(map(id, apt.parameters()))
+    assert_shares_no_parameters(ag.critic, apt)
     apt0 = flat(apt)
     metrics = ag.update(batch(), step=10, reward_free=True)
     assert "intr/apt_loss" in metrics and metrics["train/intr_reward"] > 0
     assert not torch.equal(apt0, flat(apt))
-    grads = [p.grad.clone() for p in apt.parameters()]
-    ag.update_critic(batch(1), apt.compute_reward(batch(1)), None, 10)
-    assert all(torch.equal(g, p.grad) for g, p in zip(grads, apt.parameters(), strict=True))
+    assert_critic_step_leaves_method_grads(ag, apt, batch(1), step=10)
 
 
 @pytest.mark.parametrize("representation", ["icm", "state"])
@@ -127,13 +122,9 @@ def test_full_state_dict_round_trip_includes_running_mean_and_optimizer(represen
     a = APT(OBS, ACT, **kw)
     for s in range(3):
         a.update(batch(s), 0)
-    b = APT(OBS, ACT, **kw)
-    b.load_full_state_dict(copy.deepcopy(a.full_state_dict()))
+    b = restore_into(a, APT(OBS, ACT, **kw))
     assert b.knn_rms.count.item() == pytest.approx(EPS + 3 * B * 12)
-    ra, ma = a.update_and_reward(batch(7), 0)
-    rb, mb = b.update_and_reward(batch(7), 0)
-    assert ma == mb
-    torch.testing.assert_close(ra, rb)
+    assert_continue_alike(a, b, lambda: batch(7), params=False)
 
 
 def test_options_kth_neighbour_without_running_mean_and_bad_representation():
@@ -152,7 +143,5 @@ def test_options_kth_neighbour_without_running_mean_and_bad_representation():
 
 def test_works_at_urlb_hidden_size():
     apt = APT(24, 6, hidden_dim=1024)
-    g = torch.Generator().manual_seed(0)
-    b = Batch(*(torch.randn(16, d, generator=g) for d in (24, 6, 1, 1, 24)))
-    reward, _ = apt.update_and_reward(b, 0)
-    assert reward.shape == (16, 1) and torch.isfinite(reward).all()
+    reward, _ = apt.update_and_reward(normal_batch(24, 6, 16), 0)
+    assert_intrinsic_reward(reward, 16, detached=False)

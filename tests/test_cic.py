@@ -3,12 +3,19 @@ the skill schedule, and the finetuning skill choice (fixed 0.5, grid search by r
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
 import pytest
 import torch
+from helpers import (
+    assert_backbone_updates_lower_the_loss,
+    assert_intrinsic_reward,
+    brute_entropy,
+    random_batch,
+    restore_into,
+    skill_change_steps,
+)
 
 from selfref.agents.cic import CIC, cpc_loss
 from selfref.agents.ddpg import DDPG
@@ -19,35 +26,12 @@ OBS, ACT, B, Z = 5, 3, 32, 8
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    skill = torch.rand(B, Z, generator=g)
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-        extras={"skill": skill},
-        next_extras={"skill": skill},
-    )
+    return random_batch(OBS, ACT, B, seed, skill=lambda g: torch.rand(B, Z, generator=g))
 
 
 def make(**kw) -> CIC:
     torch.manual_seed(0)
     return CIC(OBS, ACT, hidden_dim=32, skill_dim=Z, **kw)
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
-
-
-def brute_entropy(rep: np.ndarray, k: int, clip: float, eps: float = 1e-4) -> np.ndarray:
-    n = len(rep)
-    dists = np.array(
-        [sorted(np.linalg.norm(rep[i] - rep[j]) for j in range(n))[:k] for i in range(n)]
-    )
-    mean = dists.sum() / (eps + dists.size)  # running mean after one batch (prior weight eps)
-    return np.log(1.0 + np.maximum(dists / mean - clip, 0.0).mean(axis=1, keepdims=True))
 
 
 def test_cpc_loss_is_cross_entropy_of_cosine_logits_with_diagonal_targets():
@@ -71,8 +55,7 @@ def test_reward_is_knn_entropy_of_next_state_features():
     with torch.no_grad():
         rep = cic.state_net(b.next_obs).numpy()
     reward, metrics = cic.update_and_reward(b, step=0)
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all()
-    assert not reward.requires_grad
+    assert_intrinsic_reward(reward, B)
     np.testing.assert_allclose(reward.numpy(), brute_entropy(rep, 16, 5e-4), rtol=1e-4, atol=1e-5)
     assert set(metrics) == {"intr/cic_loss", "intr/cic_accuracy"}
 
@@ -81,12 +64,7 @@ def test_update_lowers_cpc_loss_and_is_disjoint_from_the_critic():
     cic = make(lr=1e-3)
     ag = DDPG(OBS, ACT, torch.device("cpu"), method=cic, hidden_dim=32)
     assert ag.actor.trunk[0].in_features == OBS + Z
-    before, b = flat(cic), batch()
-    losses = [ag.update(b, step=10, reward_free=True)["intr/cic_loss"] for _ in range(30)]
-    assert not torch.equal(before, flat(cic))
-    assert losses[-1] < losses[0]
-    assert not set(map(id, ag.critic.parameters())) & set(map(id, cic.parameters()))
-    assert not cic.compute_reward(b).requires_grad
+    assert_backbone_updates_lower_the_loss(ag, cic, batch(), "intr/cic_loss", updates=30)
 
 
 def test_skill_is_uniform_and_resampled_exactly_every_50_steps():
@@ -94,14 +72,11 @@ def test_skill_is_uniform_and_resampled_exactly_every_50_steps():
     cic = make()
     meta = cic.init_meta()
     assert meta["skill"].shape == (Z,) and meta["skill"].dtype == np.float32
-    changes = []
-    for step in range(1, 201):
-        new = cic.update_meta(meta, step, None)  # type: ignore[arg-type]
-        if not np.array_equal(new["skill"], meta["skill"]):
-            changes.append(step)
-        assert new["skill"].min() >= 0.0 and new["skill"].max() <= 1.0
-        meta = new
-    assert changes == [50, 100, 150, 200]
+
+    def in_unit_cube(skill: np.ndarray) -> None:
+        assert skill.min() >= 0.0 and skill.max() <= 1.0
+
+    assert skill_change_steps(cic, meta, 200, in_unit_cube) == [50, 100, 150, 200]
 
 
 def test_finetuning_uses_the_fixed_half_skill():
@@ -121,9 +96,7 @@ def test_grid_search_tries_each_candidate_once_and_keeps_the_best_across_a_resum
     tried = []
     for episode in range(6):
         if episode == 2:  # checkpoint and resume mid-search
-            state = copy.deepcopy(cic.full_state_dict())
-            cic = make(skill_search="grid", search_size=4)
-            cic.load_full_state_dict(state)
+            cic = restore_into(cic, make(skill_search="grid", search_size=4))
             cic.start_finetune(100)
         meta = cic.init_meta()
         level = float(meta["skill"][0])
@@ -144,4 +117,4 @@ def test_works_at_hidden_1024():
     b = batch()
     b = Batch(b.obs, b.action, b.reward, b.discount, b.next_obs, {"skill": torch.rand(B, 64)})
     reward, _ = cic.update_and_reward(b, 0)
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all()
+    assert_intrinsic_reward(reward, B, detached=False)

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
+from helpers import (
+    assert_intrinsic_reward,
+    assert_round_trip,
+    assert_shares_no_parameters,
+    flat,
+    one_hot_skills,
+    random_batch,
+)
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.diayn import DIAYN
@@ -18,26 +25,12 @@ OBS, ACT, B, K = 5, 3, 32, 16
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    skill = torch.eye(K)[torch.randint(0, K, (B,), generator=g)]
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-        extras={"skill": skill},
-        next_extras={"skill": skill},
-    )
+    return random_batch(OBS, ACT, B, seed, skill=one_hot_skills(K, B))
 
 
 def method(**kw) -> DIAYN:
     torch.manual_seed(0)
     return DIAYN(OBS, ACT, hidden_dim=32, **kw)
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
 
 
 def by_hand(diayn: DIAYN, b: Batch, scale: float) -> torch.Tensor:
@@ -56,7 +49,7 @@ def test_reward_is_log_q_of_the_skill_minus_log_prior():
     diayn, b = method(diayn_scale=2.0), batch()
     expected = by_hand(diayn, b, 2.0)  # pre-step discriminator: the pass loss and reward share
     reward, metrics = diayn.update_and_reward(b, step=0)
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all() and not reward.requires_grad
+    assert_intrinsic_reward(reward, B)
     torch.testing.assert_close(reward, expected, rtol=1e-5, atol=1e-5)
     nll = -(expected / 2.0 - math.log(K)).mean()
     assert metrics["intr/diayn_loss"] == pytest.approx(nll.item(), rel=1e-5)
@@ -82,8 +75,8 @@ def test_update_through_backbone_changes_method_not_shared_with_critic():
     assert all(np.isfinite(v) for v in metrics.values())
     assert {"intr/diayn_loss", "intr/diayn_acc", "train/intr_reward"} <= metrics.keys()
     assert not torch.equal(disc0, flat(diayn.discriminator))
-    assert not set(map(id, agent.critic.parameters())) & set(map(id, diayn.parameters()))
-    assert not set(map(id, agent.actor.parameters())) & set(map(id, diayn.parameters()))
+    assert_shares_no_parameters(agent.critic, diayn)
+    assert_shares_no_parameters(agent.actor, diayn)
 
 
 def test_skills_are_one_hot_and_resampled_exactly_every_50_steps():
@@ -110,13 +103,4 @@ def test_skills_are_one_hot_and_resampled_exactly_every_50_steps():
 
 
 def test_full_state_round_trip_includes_optimizer():
-    a = method(lr=1e-3)
-    for s in range(3):
-        a.update(batch(s), 0)
-    b = method(lr=1e-3, diayn_scale=1.0)
-    b.load_full_state_dict(copy.deepcopy(a.full_state_dict()))
-    ra, ma = a.update_and_reward(batch(5), 0)
-    rb, mb = b.update_and_reward(batch(5), 0)
-    assert ma == mb
-    torch.testing.assert_close(ra, rb)
-    torch.testing.assert_close(flat(a), flat(b))
+    assert_round_trip(method(lr=1e-3), lambda: method(lr=1e-3, diayn_scale=1.0), batch, 5)

@@ -7,6 +7,15 @@ import math
 
 import pytest
 import torch
+from helpers import (
+    assert_critic_step_leaves_method_grads,
+    assert_intrinsic_reward,
+    assert_round_trip,
+    assert_shares_no_parameters,
+    flat,
+    normal_batch,
+    random_batch,
+)
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.disagreement import Disagreement
@@ -16,18 +25,7 @@ OBS, ACT, B, H, M = 5, 3, 48, 32, 5
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-    )
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
+    return random_batch(OBS, ACT, B, seed)
 
 
 def member_predictions(method: Disagreement, b: Batch) -> list[torch.Tensor]:
@@ -49,7 +47,7 @@ def test_reward_is_unbiased_variance_across_members_averaged_over_dims():
     loss = sum(((p - b.next_obs) ** 2).sum(1).sqrt().mean() for p in preds) / M
     torch.testing.assert_close(dis.compute_reward(b), expected)
     reward, metrics = dis.update_and_reward(b, step=0)  # the reward is the pre-update variance
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all() and not reward.requires_grad
+    assert_intrinsic_reward(reward, B)
     torch.testing.assert_close(reward, expected)
     assert metrics["intr/disagreement_loss"] == pytest.approx(loss.item(), rel=1e-5)
 
@@ -89,35 +87,24 @@ def test_updates_lower_the_loss_and_keep_critic_apart():
     losses = [dis.update(b, 0)["intr/disagreement_loss"] for _ in range(50)]
     assert losses[-1] < losses[0]
     ag = DDPG(OBS, ACT, torch.device("cpu"), method=dis, hidden_dim=H)
-    assert not set(map(id, ag.critic.parameters())) & set(map(id, dis.parameters()))
+    assert_shares_no_parameters(ag.critic, dis)
     dis0 = flat(dis)
     metrics = ag.update(b, step=10, reward_free=True)
     assert "intr/disagreement_loss" in metrics
     assert not torch.equal(dis0, flat(dis))
-    grads = [p.grad.clone() for p in dis.parameters()]
-    ag.update_critic(b, dis.compute_reward(b), None, 10)
-    assert all(torch.equal(g, p.grad) for g, p in zip(grads, dis.parameters(), strict=True))
+    assert_critic_step_leaves_method_grads(ag, dis, b, step=10)
 
 
 def test_full_state_dict_round_trip_includes_optimizer():
     torch.manual_seed(0)
-    a = Disagreement(OBS, ACT, hidden_dim=H)
-    for s in range(3):
-        a.update(batch(s), 0)
-    b = Disagreement(OBS, ACT, hidden_dim=H)
-    b.load_full_state_dict(copy.deepcopy(a.full_state_dict()))
-    ra, ma = a.update_and_reward(batch(7), 0)
-    rb, mb = b.update_and_reward(batch(7), 0)
-    assert ma == mb
-    torch.testing.assert_close(ra, rb)
-    torch.testing.assert_close(flat(a), flat(b))
+    assert_round_trip(
+        Disagreement(OBS, ACT, hidden_dim=H), lambda: Disagreement(OBS, ACT, hidden_dim=H), batch, 7
+    )
 
 
 def test_works_at_urlb_hidden_size_and_rejects_a_single_model():
     dis = Disagreement(24, 6, hidden_dim=1024)
-    g = torch.Generator().manual_seed(0)
-    b = Batch(*(torch.randn(8, d, generator=g) for d in (24, 6, 1, 1, 24)))
-    reward, _ = dis.update_and_reward(b, 0)
-    assert reward.shape == (8, 1) and torch.isfinite(reward).all()
+    reward, _ = dis.update_and_reward(normal_batch(24, 6, 8), 0)
+    assert_intrinsic_reward(reward, 8, detached=False)
     with pytest.raises(ValueError, match="num_models"):
         Disagreement(24, 6, num_models=1)

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-import copy
-
 import pytest
 import torch
+from helpers import (
+    assert_critic_step_leaves_method_grads,
+    assert_intrinsic_reward,
+    assert_round_trip,
+    assert_shares_no_parameters,
+    flat,
+    normal_batch,
+    random_batch,
+)
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.icm import ICM
@@ -15,18 +22,7 @@ OBS, ACT, B, H = 5, 3, 48, 32
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-    )
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
+    return random_batch(OBS, ACT, B, seed)
 
 
 def mlp2(net: torch.nn.Sequential, x: torch.Tensor) -> torch.Tensor:
@@ -47,7 +43,7 @@ def test_reward_is_log_one_plus_scaled_forward_error_of_the_n_step_next_state():
     expected = torch.log(1 + 2.0 * err)
     torch.testing.assert_close(icm.compute_reward(b), expected)
     reward, metrics = icm.update_and_reward(b, step=0)  # the reward is the pre-update error
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all() and not reward.requires_grad
+    assert_intrinsic_reward(reward, B)
     torch.testing.assert_close(reward, expected)
     assert metrics["intr/icm_loss"] == pytest.approx((err.mean() + inv.mean()).item(), rel=1e-5)
     assert metrics["intr/icm_forward_error"] == pytest.approx(err.mean().item(), rel=1e-5)
@@ -69,35 +65,22 @@ def test_backbone_update_keeps_icm_and_critic_apart():
     torch.manual_seed(0)
     icm = ICM(OBS, ACT, hidden_dim=H)
     ag = DDPG(OBS, ACT, torch.device("cpu"), method=icm, hidden_dim=H)
-    assert not set(map(id, ag.critic.parameters())) & set(map(id, icm.parameters()))
-    assert not set(map(id, ag.actor.parameters())) & set(map(id, icm.parameters()))
+    assert_shares_no_parameters(ag.critic, icm)
+    assert_shares_no_parameters(ag.actor, icm)
     icm0, critic0 = flat(icm), flat(ag.critic)
     metrics = ag.update(batch(), step=10, reward_free=True)
     assert "intr/icm_loss" in metrics and metrics["train/intr_reward"] > 0
     assert not torch.equal(icm0, flat(icm)) and not torch.equal(critic0, flat(ag.critic))
     # The critic's step leaves no gradient in ICM's parameters beyond ICM's own step.
-    grads = [p.grad.clone() for p in icm.parameters()]
-    ag.update_critic(batch(1), icm.compute_reward(batch(1)), None, 10)
-    assert all(torch.equal(g, p.grad) for g, p in zip(grads, icm.parameters(), strict=True))
+    assert_critic_step_leaves_method_grads(ag, icm, batch(1), step=10)
 
 
 def test_full_state_dict_round_trip_includes_optimizer():
     torch.manual_seed(0)
-    a = ICM(OBS, ACT, hidden_dim=H)
-    for s in range(3):
-        a.update(batch(s), 0)
-    b = ICM(OBS, ACT, hidden_dim=H)
-    b.load_full_state_dict(copy.deepcopy(a.full_state_dict()))
-    ra, ma = a.update_and_reward(batch(7), 0)
-    rb, mb = b.update_and_reward(batch(7), 0)
-    assert ma == mb
-    torch.testing.assert_close(ra, rb)
-    torch.testing.assert_close(flat(a), flat(b))
+    assert_round_trip(ICM(OBS, ACT, hidden_dim=H), lambda: ICM(OBS, ACT, hidden_dim=H), batch, 7)
 
 
 def test_works_at_urlb_hidden_size():
     icm = ICM(24, 6, hidden_dim=1024)
-    g = torch.Generator().manual_seed(0)
-    b = Batch(*(torch.randn(8, d, generator=g) for d in (24, 6, 1, 1, 24)))
-    reward, _ = icm.update_and_reward(b, 0)
-    assert reward.shape == (8, 1) and torch.isfinite(reward).all()
+    reward, _ = icm.update_and_reward(normal_batch(24, 6, 8), 0)
+    assert_intrinsic_reward(reward, 8, detached=False)

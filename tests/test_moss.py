@@ -8,6 +8,13 @@ import copy
 import numpy as np
 import pytest
 import torch
+from helpers import (
+    assert_intrinsic_reward,
+    assert_shares_no_parameters,
+    brute_knn_dists,
+    random_batch,
+    restore_into,
+)
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.moss import MOSS
@@ -23,16 +30,7 @@ def make(**kw) -> MOSS:
 
 
 def batch(skill: torch.Tensor, seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-        extras={"skill": skill},
-        next_extras={"skill": skill},
-    )
+    return random_batch(OBS, ACT, B, seed, skill=skill)
 
 
 def mixed_skills(mode: str) -> tuple[torch.Tensor, np.ndarray]:
@@ -87,16 +85,14 @@ def test_reward_is_standardised_entropy_negated_in_control_mode(mode):
     b = batch(skill)
     with torch.no_grad():
         rep = moss.state_net(b.next_obs).numpy()
-    dists = np.array(
-        [sorted(np.linalg.norm(rep[i] - rep[j]) for j in range(B))[:16] for i in range(B)]
-    )
+    dists = brute_knn_dists(rep, 16)
     n, eps = dists.size, 1e-4
     mean = dists.sum() / (eps + n)  # running statistics after one batch (prior 0, 1, weight eps)
     var = (eps + dists.var() * n + dists.mean() ** 2 * eps * n / (eps + n)) / (eps + n)
     z = np.maximum((dists - mean) / np.sqrt(var) - 5e-4, 0.0)
     expected = np.log1p(z.mean(axis=1, keepdims=True)) * np.where(control, -1.0, 1.0)[:, None]
     reward, metrics = moss.update_and_reward(b, step=0)
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all() and not reward.requires_grad
+    assert_intrinsic_reward(reward, B)
     np.testing.assert_allclose(reward.numpy(), expected, rtol=1e-4, atol=1e-5)
     assert (reward[torch.as_tensor(control)] <= 0).all() and (reward[~control] >= 0).all()
     assert metrics["intr/moss_control_frac"] == pytest.approx(0.5)
@@ -109,7 +105,7 @@ def test_update_through_the_backbone_is_disjoint_from_the_critic():
     before = copy.deepcopy(list(moss.parameters()))
     ag.update(batch(mixed_skills("sign")[0]), step=10, reward_free=True)
     assert any(not torch.equal(a, p) for a, p in zip(before, moss.parameters(), strict=True))
-    assert not set(map(id, ag.critic.parameters())) & set(map(id, moss.parameters()))
+    assert_shares_no_parameters(ag.critic, moss)
 
 
 def test_constant_search_is_the_half_explore_skill():
@@ -140,9 +136,7 @@ def test_random_search_draws_pretraining_skills_and_keeps_the_best_across_a_resu
     metas = []
     for i, ret in enumerate((2.0, 9.0, 5.0)):
         if i == 2:
-            state = copy.deepcopy(moss.full_state_dict())
-            moss = make(skill_search="random", search_size=3)
-            moss.load_full_state_dict(state)
+            moss = restore_into(moss, make(skill_search="random", search_size=3))
             moss.start_finetune(100)
         meta = moss.init_meta()
         assert np.all(np.abs(meta["skill"]) <= 1) and len(set(np.sign(meta["skill"]))) == 1

@@ -3,11 +3,17 @@ brute-force k-th nearest distance, the FIFO queue, the EMA target and checkpoint
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import pytest
 import torch
+from helpers import (
+    assert_continue_alike,
+    assert_intrinsic_reward,
+    assert_shares_no_parameters,
+    flat,
+    random_batch,
+    restore_into,
+)
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.proto import ProtoRL, sinkhorn_knopp
@@ -19,23 +25,12 @@ SMALL = dict(hidden_dim=32, pred_dim=8, proj_dim=16, num_protos=4, queue_size=12
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-    )
+    return random_batch(OBS, ACT, B, seed)
 
 
 def method(**kw) -> ProtoRL:
     torch.manual_seed(0)
     return ProtoRL(OBS, ACT, **{**SMALL, **kw})
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
 
 
 def numpy_sinkhorn(scores: np.ndarray, iters: int) -> np.ndarray:
@@ -93,7 +88,7 @@ def test_reward_is_kth_nearest_distance_to_filled_queue_which_fills_fifo():
     for call in range(5):
         b = batch(call)
         reward = m.compute_reward(b)
-        assert reward.shape == (B, 1) and torch.isfinite(reward).all()
+        assert_intrinsic_reward(reward, B, detached=False)
         z = embed_by_hand(m, b.next_obs)
         filled = min(4 * (call + 1), 12)
         assert int(m.num_enqueued) == 4 * (call + 1)
@@ -150,8 +145,8 @@ def test_through_backbone_reward_has_no_grad_and_params_are_disjoint_from_critic
     ag = DDPG(OBS, ACT, torch.device("cpu"), method=ProtoRL(OBS, ACT, **SMALL), hidden_dim=32)
     m = ag.method
     assert isinstance(m, ProtoRL) and m.skill_dim == 0 and m.init_meta() == {}
-    assert not set(map(id, ag.critic.parameters())) & set(map(id, m.parameters()))
-    assert not set(map(id, ag.actor.parameters())) & set(map(id, m.parameters()))
+    assert_shares_no_parameters(ag.critic, m)
+    assert_shares_no_parameters(ag.actor, m)
     before = flat(m)
     metrics = ag.update(batch(), step=10, reward_free=True)
     assert {"intr/proto_loss", "intr/proto_protos_used", "train/intr_reward"} <= set(metrics)
@@ -165,16 +160,9 @@ def test_full_state_dict_round_trip_restores_queue_and_optimizer():
     a = method()
     for step in range(3):
         a.update_and_reward(batch(step), step)
-    b = method(hidden_dim=1024)  # hidden_dim is not used by ProtoRL's networks
-    b.load_full_state_dict(copy.deepcopy(a.full_state_dict()))
+    b = restore_into(a, method(hidden_dim=1024))  # hidden_dim is not used by ProtoRL's networks
     assert torch.equal(a.queue, b.queue) and int(b.num_enqueued) == 12
-    torch.manual_seed(5)
-    ra, ma = a.update_and_reward(batch(7), 3)
-    torch.manual_seed(5)
-    rb, mb = b.update_and_reward(batch(7), 3)
-    assert ma == mb
-    torch.testing.assert_close(ra, rb)
-    torch.testing.assert_close(flat(a), flat(b))
+    assert_continue_alike(a, b, lambda: batch(7), 3, torch_seed=5)
 
 
 def test_inconsistent_sizes_are_a_config_error():

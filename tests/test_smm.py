@@ -3,12 +3,20 @@ finetuning choice (try each skill once after the seed steps, keep the best) on s
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
 import pytest
 import torch
+from helpers import (
+    assert_intrinsic_reward,
+    assert_round_trip,
+    assert_shares_no_parameters,
+    flat,
+    one_hot_skills,
+    random_batch,
+    restore_into,
+)
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.smm import SMM
@@ -18,26 +26,12 @@ OBS, ACT, B, K, CODE = 5, 3, 32, 4, 8
 
 
 def batch(seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    skill = torch.eye(K)[torch.randint(0, K, (B,), generator=g)]
-    return Batch(
-        obs=torch.randn(B, OBS, generator=g),
-        action=torch.rand(B, ACT, generator=g) * 2 - 1,
-        reward=torch.rand(B, 1, generator=g),
-        discount=torch.full((B, 1), 0.99**3),
-        next_obs=torch.randn(B, OBS, generator=g),
-        extras={"skill": skill},
-        next_extras={"skill": skill},
-    )
+    return random_batch(OBS, ACT, B, seed, skill=one_hot_skills(K, B))
 
 
 def method(**kw) -> SMM:
     torch.manual_seed(0)
     return SMM(OBS, ACT, hidden_dim=32, vae_hidden_dim=16, code_dim=CODE, **kw)
-
-
-def flat(module: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in module.parameters()])
 
 
 def test_reward_is_weighted_sum_of_reconstruction_log_prior_and_cross_entropy():
@@ -60,7 +54,7 @@ def test_reward_is_weighted_sum_of_reconstruction_log_prior_and_cross_entropy():
     kl = (-0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(1)).mean()
     torch.manual_seed(7)
     reward, metrics = smm.update_and_reward(b, step=0)
-    assert reward.shape == (B, 1) and torch.isfinite(reward).all() and not reward.requires_grad
+    assert_intrinsic_reward(reward, B)
     torch.testing.assert_close(reward, expected, rtol=1e-5, atol=1e-4)
     mse = ((x - recon) ** 2).mean()
     assert metrics["intr/smm_vae_loss"] == pytest.approx((0.5 * kl + mse).item(), rel=1e-5)
@@ -78,9 +72,8 @@ def test_update_through_backbone_steps_vae_and_discriminator_only():
     assert {"intr/smm_vae_loss", "intr/smm_disc_loss", "intr/smm_state_ent"} <= metrics.keys()
     assert not torch.equal(vae0, flat(smm.vae))
     assert not torch.equal(disc0, flat(smm.discriminator))
-    assert not set(map(id, agent.critic.parameters())) & set(map(id, smm.parameters()))
-    r = smm.compute_reward(batch(1))
-    assert r.shape == (B, 1) and torch.isfinite(r).all() and not r.requires_grad
+    assert_shares_no_parameters(agent.critic, smm)
+    assert_intrinsic_reward(smm.compute_reward(batch(1)), B)
 
 
 def test_pretraining_skill_is_one_hot_and_kept_for_the_whole_episode():
@@ -134,8 +127,7 @@ def test_search_without_seed_steps_ties_and_resume():
     step = run_episodes(smm, {0: 3.0, 1: 7.0, 2: 7.0, 3: 1.0}, 2, 250, 0)
     assert (~smm.ft_returns.isnan()).tolist() == [True, True, False, False]
     # A checkpoint mid-search: the restored method continues where it stopped.
-    resumed = method()
-    resumed.load_full_state_dict(copy.deepcopy(smm.full_state_dict()))
+    resumed = restore_into(smm, method())
     resumed.start_finetune(num_seed_steps=0)
     assert int(resumed.init_meta()["skill"].argmax()) == 2
     run_episodes(resumed, {0: 3.0, 1: 7.0, 2: 7.0, 3: 1.0}, 2, 250, step)
@@ -143,15 +135,4 @@ def test_search_without_seed_steps_ties_and_resume():
 
 
 def test_full_state_round_trip_includes_optimizers():
-    a = method()
-    for s in range(3):
-        a.update(batch(s), 0)
-    b = method()
-    b.load_full_state_dict(copy.deepcopy(a.full_state_dict()))
-    torch.manual_seed(5)
-    ra, ma = a.update_and_reward(batch(5), 0)
-    torch.manual_seed(5)
-    rb, mb = b.update_and_reward(batch(5), 0)
-    assert ma == mb
-    torch.testing.assert_close(ra, rb)
-    torch.testing.assert_close(flat(a), flat(b))
+    assert_round_trip(method(), method, batch, 5, torch_seed=5)
