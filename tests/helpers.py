@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -153,3 +154,25 @@ def brute_entropy(rep: np.ndarray, k: int, clip: float, eps: float = 1e-4) -> np
     dists = brute_knn_dists(rep, k)
     mean = dists.sum() / (eps + dists.size)
     return np.log(1.0 + np.maximum(dists / mean - clip, 0.0).mean(axis=1, keepdims=True))
+
+
+def kill_after_checkpoint_and_resume(cmd: list[str], run: Path) -> str:
+    """Start `cmd`, SIGKILL it shortly after `run`'s first checkpoint appears, run it again to
+    completion and return the resumed run's stdout (asserting it resumed)."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "checkpoint.pt").exists():
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "resuming from" in out.stdout
+    return out.stdout

@@ -6,11 +6,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +14,7 @@ import pandas as pd
 import pytest
 import torch
 from conftest import TINY, compose_cfg, run_cli
+from helpers import kill_after_checkpoint_and_resume
 
 from selfref.agents import METHODS
 from selfref.errors import ConfigError
@@ -267,16 +264,6 @@ def test_resume_with_sr_after_kill_9(tmp_path):
     root = tmp_path / "killed"
     cmd = [sys.executable, "-m", "selfref", "pretrain", *RESUME, f"root_dir={root}"]
     run = root / "pretrain" / MAZE / f"rnd{TAG}" / "seed0"
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (run / "checkpoint.pt").exists():
-        time.sleep(0.05)
-    time.sleep(0.3)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert "resuming from" in out.stdout
+    kill_after_checkpoint_and_resume(cmd, run)
     compare_sr_runs(Path(ref.run_dir), run)
     assert np.isfinite(pd.read_csv(run / "train.csv")["sr/memory_size"]).all()

@@ -4,17 +4,14 @@ resume, snapshot checks."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd
 import pytest
 import torch
 from conftest import compose_cfg
+from helpers import kill_after_checkpoint_and_resume
 
 from selfref.errors import ConfigError
 from selfref.train.workspace import Workspace, snapshot_path
@@ -190,17 +187,7 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path, tiny):
     root = tmp_path / "killed"
     cmd = _cli(*args, f"root_dir={root}")
     run = root / "pretrain" / MAZE / "rnd" / "seed0"
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (run / "checkpoint.pt").exists():
-        time.sleep(0.05)
-    time.sleep(0.3)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert "resuming from" in out.stdout
+    kill_after_checkpoint_and_resume(cmd, run)
     a = torch.load(ref.run_dir / "snapshots/snapshot_5000.pt", weights_only=True)["state"]
     b = torch.load(run / "snapshots/snapshot_5000.pt", weights_only=True)["state"]
     for part in ("actor", "critic"):
