@@ -27,6 +27,7 @@ import torch
 from selfref.agents import make_agent
 from selfref.replay import ReplayBuffer
 from selfref.sr import SRConfig
+from selfref.utils import flush_denormals
 
 OBS_DIM = {"walker": 24, "quadruped": 78}
 ACTION_DIM = {"walker": 6, "quadruped": 12}
@@ -152,7 +153,7 @@ def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
     assert agent.sr is not None
     mem = agent.sr.memory
     fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
-    archive = mem.table.nbytes + mem.traj_start.nbytes + mem.episode_last.nbytes
+    archive = mem.states.nbytes + mem.traj_start.nbytes + mem.episode_last.nbytes
     index = cfg.window * obs_dim * 4  # the window's normalised keys in the backend
     mb = 1 / 2**20
     return {
@@ -165,6 +166,7 @@ def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
 
 
 def main() -> None:
+    flush_denormals()  # as `selfref` does, before torch starts its worker threads
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--domains", nargs="+", default=["walker", "quadruped"])
     parser.add_argument("--windows", nargs="+", type=int, default=[10_000, 100_000, 1_000_000])

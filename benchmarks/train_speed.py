@@ -37,6 +37,7 @@ from hydra import compose, initialize_config_dir
 
 from selfref.cli import CONFIG_PATH
 from selfref.train.workspace import Workspace
+from selfref.utils import flush_denormals
 
 URLB_WALKER_RND_FPS = 29.0
 
@@ -101,6 +102,7 @@ def loop_timings(
 
 
 def main() -> None:
+    flush_denormals()  # as `selfref` does, before torch starts its worker threads
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", nargs="+", default=["rnd"], help="e.g. all ten methods")
     parser.add_argument("--domains", nargs="+", default=["walker", "quadruped"])

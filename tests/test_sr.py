@@ -22,6 +22,7 @@ from selfref.agents import METHODS, make_agent
 from selfref.errors import ConfigError
 from selfref.replay import ReplayBuffer
 from selfref.sr import Aggregator, PPOConfig, QueryModule, ReferenceMemory, SelfReference, SRConfig
+from selfref.sr.aggregate import mix, project_many
 from selfref.sr.memory import archive_size
 
 CPU = torch.device("cpu")
@@ -310,12 +311,8 @@ def drive_and_check_gathering(mode: str, archive: int | None = None) -> tuple[in
             (batch.extras["sr_keys"], batch.obs),
             (batch.next_extras["sr_keys"], batch.next_obs),
         ):
-            tokens = sr.references(ids, len(ids)).numpy()
-            # Each token is [state, one-hot of its step index within the trajectory].
-            assert tokens.shape == (len(ids), k * d, OBS + d)
-            steps = np.tile(np.eye(d, dtype=np.float32), (k, 1))
-            assert (tokens[:, :, OBS:] == steps).all()
-            refs = tokens[:, :, :OBS]
+            refs = sr.references(ids, len(ids)).numpy()
+            assert refs.shape == (len(ids), k * d, OBS)
             for row, key in zip(refs, obs[:, 0].tolist(), strict=True):
                 checked += 1
                 bad += int(not np.array_equal(row, expected[key]))
@@ -540,19 +537,48 @@ def test_mlp_encoder_equals_textbook_attention():
 @pytest.mark.parametrize("encoder", ["linear", "mlp"])
 @pytest.mark.parametrize("out_proj", [True, False])
 def test_project_equals_u_times_the_consuming_weight(encoder, out_proj, batch):
-    """`project(x, refs, W)` (u's contribution to the next layer, without forming u)."""
+    """`project(x, refs, W)` (u's contribution to the next layer, without forming u when
+    folding pays: at batch 100 here, not at 9)."""
     agg = _aggregator(encoder, out_proj)
+    if out_proj:
+        assert agg.fold_pays(100, 8) and not agg.fold_pays(9, 8)
     x, refs = _refs(b=batch)
     g = torch.Generator().manual_seed(2)
     w2 = torch.randn(12, 8, generator=g, dtype=torch.float64)
-    w3 = torch.randn(2, 12, 8, generator=g, dtype=torch.float64)
+    w3 = torch.randn(12, 16, generator=g, dtype=torch.float64)
     u = hand_attention(agg, x, refs)
     torch.testing.assert_close(agg.project(x, refs, w2), u @ w2, atol=1e-10, rtol=0)
     torch.testing.assert_close(agg.project(x, refs, w3), u @ w3, atol=1e-10, rtol=0)
+    if encoder == "linear":  # the folded form itself, whether or not project chooses it
+        f = agg.fold(w2)
+        z = mix(x, refs, f.query, f.query_bias, agg.traj_len).flatten(1)
+        torch.testing.assert_close(z @ f.value + f.value_bias, u @ w2, atol=1e-10, rtol=0)
     # Same gradients as the materialised computation.
     params = list(agg.parameters())
     g1 = torch.autograd.grad(agg.project(x, refs, w3).square().sum(), params)
     g2 = torch.autograd.grad((hand_attention(agg, x, refs) @ w3).square().sum(), params)
+    for a, b in zip(g1, g2, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
+
+
+@pytest.mark.parametrize("batch", [9, 100])
+def test_project_many_shares_one_attention_with_the_same_results(batch):
+    """Aggregators attending from the same input to the same states (the actor's and the
+    target critic's on the next state), evaluated with their heads side by side: each result
+    and gradient equals its own textbook computation, an mlp aggregator among them included."""
+    aggs = [_aggregator(seed=0), _aggregator(out_proj=False, seed=1), _aggregator("mlp", seed=2)]
+    x, refs = _refs(b=batch)
+    g = torch.Generator().manual_seed(4)
+    weights = [torch.randn(12, n, generator=g, dtype=torch.float64) for n in (8, 16, 4)]
+    got = project_many(x, refs, list(zip(aggs, weights, strict=True)))
+    for agg, w, out in zip(aggs, weights, got, strict=True):
+        torch.testing.assert_close(out, hand_attention(agg, x, refs) @ w, atol=1e-10, rtol=0)
+    params = [p for agg in aggs for p in agg.parameters()]
+    g1 = torch.autograd.grad(sum(o.square().sum() for o in got), params)
+    pairs = zip(aggs, weights, strict=True)
+    g2 = torch.autograd.grad(
+        sum((hand_attention(a, x, refs) @ w).square().sum() for a, w in pairs), params
+    )
     for a, b in zip(g1, g2, strict=True):
         torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
 
@@ -851,7 +877,8 @@ def test_actor_and_critic_consume_u_like_the_unfused_networks(b):
     h = torch.cat([critic.trunk(torch.cat([x, action], dim=1)), u], dim=1)
     ws, bs = list(critic.heads.weights), critic.heads.biases
     if ws[0].shape[1] != h.shape[1]:  # u's rows kept apart
-        ws[0] = torch.cat([ws[0], critic.heads.ref_weight], dim=1)
+        per_head = critic.heads.ref_weight.unflatten(1, (2, -1)).transpose(0, 1)  # (2, U, H)
+        ws[0] = torch.cat([ws[0], per_head], dim=1)
     qs = []
     for i in range(2):
         z = torch.relu(h @ ws[0][i] + bs[0][i])

@@ -19,6 +19,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from selfref.errors import ConfigError
+from selfref.utils import flush_denormals
 
 CONFIG_PATH = str(Path(__file__).parent / "configs")
 
@@ -148,6 +149,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(USAGE, end="")
         return
     command, rest = args[0], args[1:]
+    flush_denormals()  # before torch starts its worker threads, which inherit it
     try:
         if command == "demo":
             demo_main(rest)

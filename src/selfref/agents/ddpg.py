@@ -21,6 +21,7 @@ from selfref.agents.base import URLMethod
 from selfref.errors import ConfigError
 from selfref.replay import Batch
 from selfref.sr import Aggregator, SelfReference
+from selfref.sr.aggregate import project_many
 from selfref.utils import make_adam, schedule, soft_update, weight_init
 
 
@@ -77,19 +78,28 @@ class Actor(nn.Module):
             self.ref_weight = nn.Parameter(full[:, hidden_dim:].T.clone())
         self.aggregator = aggregator  # after weight_init: it keeps its own initialisation
 
-    def forward(
-        self, obs: Tensor, skill: Tensor | None = None, refs: Tensor | None = None
-    ) -> Tensor:
-        x = _cat(obs, skill)
-        feature = self.trunk(x)
-        if self.ref_weight is None or refs is None:
-            return torch.tanh(self.policy(feature))
-        # policy[0] on [feature, u]: u's part comes from the aggregator without forming u (or is
-        # u @ W itself in the `noise` ablation, where refs is u).
+    def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
+        """The reference vector's contribution to policy[0]: (B, hidden), computed by the
+        aggregator without forming u (or u @ W itself in the `noise` ablation, where refs is u)."""
+        if refs is None or self.ref_weight is None:
+            return None
         if self.aggregator is None:
-            ref_term = refs @ self.ref_weight
-        else:
-            ref_term = self.aggregator.project(x, refs, self.ref_weight)
+            return refs @ self.ref_weight
+        return self.aggregator.project(_cat(obs, skill), refs, self.ref_weight)
+
+    def forward(
+        self,
+        obs: Tensor,
+        skill: Tensor | None = None,
+        refs: Tensor | None = None,
+        ref_term: Tensor | None = None,
+    ) -> Tensor:
+        """`ref_term`, when given, is `reference`'s output computed already."""
+        feature = self.trunk(_cat(obs, skill))
+        if ref_term is None:
+            ref_term = self.reference(obs, skill, refs)
+        if ref_term is None:
+            return torch.tanh(self.policy(feature))
         return torch.tanh(self.policy[1:](self.policy[0](feature) + ref_term))
 
 
@@ -109,19 +119,23 @@ class TwinHeads(nn.Module):
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(num, 1, b)))
         # The first layer acts on [feature, u]; u's rows are a parameter of their own (as in
-        # Actor), initialised as part of the same orthogonal matrix.
+        # Actor), initialised as part of the same orthogonal matrix, with the heads side by
+        # side, (U, num·hidden): u's contribution to both heads is one matmul.
         self.ref_weight: nn.Parameter | None = None
         if ref_dim:
             full = self.weights[0].data
             self.weights[0] = nn.Parameter(full[:, :in_dim].clone())
-            self.ref_weight = nn.Parameter(full[:, in_dim:].clone())
+            self.ref_weight = nn.Parameter(full[:, in_dim:].transpose(0, 1).flatten(1).clone())
 
     def forward(self, h: Tensor, ref_term: Tensor | None = None) -> Tensor:
-        """h: (B, in_dim) → (num, B, 1). `ref_term` (num, B, hidden) is u's contribution to
-        the first layer (`Critic.reference`)."""
+        """h: (B, in_dim) → (num, B, 1). `ref_term` (B, num·hidden) is u's contribution to
+        the first layer (`Critic.reference`), the heads side by side."""
         w0 = self.weights[0]
-        x = h.unsqueeze(0).expand(w0.shape[0], -1, -1)
-        b0 = self.biases[0] if ref_term is None else self.biases[0] + ref_term
+        num = w0.shape[0]
+        x = h.unsqueeze(0).expand(num, -1, -1)
+        b0 = self.biases[0]
+        if ref_term is not None:
+            b0 = b0 + ref_term.view(ref_term.shape[0], num, -1).transpose(0, 1)
         x = torch.baddbmm(b0, x, w0)
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
             x = torch.baddbmm(b, F.relu(x), w)
@@ -154,8 +168,8 @@ class Critic(nn.Module):
         self.aggregator = aggregator
 
     def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
-        """The reference vector's contribution to both heads' first layer: (2, B, hidden)."""
-        w = self.heads.ref_weight  # (2, U, hidden)
+        """The reference vector's contribution to both heads' first layer: (B, 2·hidden)."""
+        w = self.heads.ref_weight  # (U, 2·hidden)
         if refs is None or w is None:
             return None
         if self.aggregator is None:  # `noise`: refs is u itself
@@ -314,6 +328,23 @@ class DDPG:
             return both[:b], both[b:]
         return self.sr.references(keys, b), self.sr.references(next_keys, b)
 
+    def next_reference_terms(
+        self, next_obs: Tensor, skill: Tensor | None, next_refs: Tensor | None
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """The actor's and the target critic's reference terms for the next state. Both
+        aggregators attend from [s', skill] to the same retrieved states, so one attention
+        with their heads side by side serves both (`selfref.sr.aggregate.project_many`)."""
+        actor_agg, target_agg = self.actor.aggregator, self.critic_target.aggregator
+        wa, wt = self.actor.ref_weight, self.critic_target.heads.ref_weight
+        if next_refs is None or actor_agg is None or target_agg is None or wa is None or wt is None:
+            return (
+                self.actor.reference(next_obs, skill, next_refs),
+                self.critic_target.reference(next_obs, skill, next_refs),
+            )
+        x = _cat(next_obs, skill)
+        actor_term, target_term = project_many(x, next_refs, [(actor_agg, wa), (target_agg, wt)])
+        return actor_term, target_term
+
     def update_critic(
         self,
         batch: Batch,
@@ -325,10 +356,13 @@ class DDPG:
     ) -> dict[str, float]:
         std = self.stddev(step)
         with torch.no_grad():  # the next state is valued under the transition's skill (URLB)
-            next_mu = self.actor(batch.next_obs, skill, next_refs)
+            actor_term, target_term = self.next_reference_terms(batch.next_obs, skill, next_refs)
+            next_mu = self.actor(batch.next_obs, skill, ref_term=actor_term)
             next_action = noisy_action(next_mu, std, self.stddev_clip)
             target_q = (
-                self.critic_target(batch.next_obs, next_action, skill, next_refs).min(dim=0).values
+                self.critic_target(batch.next_obs, next_action, skill, ref_term=target_term)
+                .min(dim=0)
+                .values
             )
             target = reward + batch.discount * target_q
         ref_term = self.critic.reference(batch.obs, skill, refs)

@@ -13,22 +13,42 @@ Per head h, with q_h the head's query and W_{k,h}, W_{v,h} its rows of the encod
              = W_{v,h} (Σ_j α_hj s_j) + b_{v,h} + T_hᵀ β_h
 
 where c = q_h · b_{k,h} is the same for every token (softmax ignores it, so the linear K encoder
-has no bias) and β_h sums the
-attention each step index receives. So each token costs O(obs_dim) per head instead of O(U):
-this is the same function as materialised attention (tests check it against
-`F.scaled_dot_product_attention`), just computed in the order that is cheap for small states.
+has no bias) and β_h sums the attention each step index receives. So each token costs
+O(obs_dim) per head instead of O(U): the same function as materialised attention (tests check
+it against `F.scaled_dot_product_attention`), computed in the order that is cheap for small
+states. Both ends are linear in the parameters, so they fold (`Folded`): the query side into
+one (in_dim → H·(obs + D)) map, the value side, with the output projection and the consumer's
+weight, into one (H·(obs + D) → out) map. `project_many` then evaluates several aggregators
+that attend from the same input to the same states (the actor's and the target critic's, on
+the next state) as one attention with their heads side by side.
+
 `encoder="mlp"` gives K/V encoders with a hidden layer, computed token by token.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 ENCODERS = ("linear", "mlp")
+
+
+@dataclass(frozen=True)
+class Folded:
+    """A linear aggregator with its consumer's weight folded in (see the module doc).
+
+    `x @ query + query_bias` gives each head's [W_{k,h}ᵀ q_h, T_h q_h] / √dh, (B, H·(obs + D));
+    `z @ value + value_bias`, with z each head's [Σ α s, β] side by side, is u @ weight."""
+
+    query: Tensor  # (in_dim, H·(obs + D))
+    query_bias: Tensor  # (H·(obs + D),)
+    value: Tensor  # (…, H·(obs + D), out)
+    value_bias: Tensor  # (…, 1, out)
 
 
 class Aggregator(nn.Module):
@@ -66,72 +86,70 @@ class Aggregator(nn.Module):
         self.out: nn.Module = nn.Linear(ref_dim, ref_dim) if out_proj else nn.Identity()
 
     def forward(self, x: Tensor, refs: Tensor) -> Tensor:
-        """x: (B, in_dim) attention-query input; refs: (B, k·D, obs_dim) retrieved states (or
-        `with_steps` tokens) → u: (B, U)."""
+        """x: (B, in_dim) attention-query input; refs: (B, k·D, obs_dim) retrieved states, each
+        key's D states in time order → u: (B, U)."""
         if self.encoder == "linear":
-            mixed = self._attend(x, refs)
-            u = torch.einsum("bhe,hed->bhd", mixed, self._value_blocks()).flatten(1)
-            u = u + self.v_enc.bias  # type: ignore[operator]
-        else:
-            u = self.token_attention(x, refs[..., : self.obs_dim])
-        return self.out(u)
+            query, query_bias = self._query_fold()
+            return self._u(mix(x, refs, query, query_bias, self.traj_len))
+        return self.out(self.token_attention(x, refs))
 
-    def _tokens(self, refs: Tensor) -> Tensor:
-        if refs.shape[-1] == self.obs_dim + self.traj_len:
-            return refs
-        return with_steps(refs, self.traj_len)
+    def _u(self, z: Tensor) -> Tensor:
+        """u from the attention's per-head [Σ α s, β], z: (B, H, obs + D)."""
+        u = torch.einsum("bhe,hed->bhd", z, self._value_blocks()).flatten(1)
+        return self.out(u + self.v_enc.bias)  # type: ignore[operator]
 
-    def _attend(self, x: Tensor, refs: Tensor) -> Tensor:
-        """Linear path: per head, Σ_j α_hj [s_j, onehot(t_j)] = [Σ α s, β]: (B, H, obs + D).
+    def fold_pays(self, batch: int, out: int) -> bool:
+        """Whether folding the value side with an (U, out) weight takes fewer multiply-adds
+        than forming u for `batch` rows: it does for small states and large batches (walker's
+        24-d states at batch 512), not for one row (acting)."""
+        e, u = self.heads * (self.obs_dim + self.traj_len), self.ref_dim
+        folded = e * self.head_dim * u * isinstance(self.out, nn.Linear) + e * u * out
+        folded += batch * e * out
+        formed = batch * (e * self.head_dim + u * u * isinstance(self.out, nn.Linear) + u * out)
+        return folded < formed
 
-        Scores are q_h · (W_{k,h} s_j + T_{h,t_j}) = (W_{k,h}ᵀ q_h, T_h q_h) · [s_j, onehot(t_j)],
-        so one batched matmul over the step-augmented tokens gives them, and one more gives
-        the attention-weighted states and the attention mass of each step index."""
-        tokens = self._tokens(refs)
-        b = tokens.shape[0]
+    def _query_fold(self) -> tuple[Tensor, Tensor]:
+        """Per head, x ↦ [W_{k,h}ᵀ q_h, T_h q_h] / √dh as one linear map: (in, H·(obs + D))."""
         h, dh = self.heads, self.head_dim
+        q_enc: nn.Linear = self.q_enc
         k_enc: nn.Linear = self.k_enc  # type: ignore[assignment]
-        # [W_{k,h}ᵀ | T_hᵀ] per head: (H, dh, obs + D)
-        keys = torch.cat(
+        keys = torch.cat(  # [W_{k,h} | T_hᵀ] per head: (H, dh, obs + D)
             [k_enc.weight.view(h, dh, self.obs_dim), self.time.view(-1, h, dh).permute(1, 2, 0)],
             dim=2,
-        )
-        q = self.q_enc(x).view(b, h, dh) * (1.0 / math.sqrt(dh))
-        qk = torch.einsum("bhd,hde->bhe", q, keys)  # (B, H, obs + D)
-        alpha = torch.softmax(torch.bmm(qk, tokens.transpose(1, 2)), dim=-1)  # (B, H, N)
-        return torch.bmm(alpha, tokens)
+        ) * (1.0 / math.sqrt(dh))
+        query = torch.einsum("hdi,hde->ihe", q_enc.weight.view(h, dh, -1), keys).flatten(1)
+        query_bias = torch.einsum("hd,hde->he", q_enc.bias.view(h, dh), keys).flatten()
+        return query, query_bias
 
     def _value_blocks(self) -> Tensor:
-        """[W_{v,h}ᵀ ; T_h] per head: (H, obs + D, dh), so that z_h = [Σ α s, β]_h @ block + b_v."""
+        """[W_{v,h}ᵀ ; T_h] per head: (H, obs + D, dh), so that z_h @ block + b_{v,h} = u_h."""
         h, dh = self.heads, self.head_dim
         v_enc: nn.Linear = self.v_enc  # type: ignore[assignment]
         wv = v_enc.weight.view(h, dh, self.obs_dim).transpose(1, 2)  # (H, obs, dh)
         t = self.time.view(self.traj_len, h, dh).transpose(0, 1)  # (H, D, dh)
         return torch.cat([wv, t], dim=1)
 
-    def project(self, x: Tensor, refs: Tensor, weight: Tensor) -> Tensor:
-        """u @ weight, the reference vector's contribution to the layer that consumes it, for
-        weight (U, out) → (B, out) or (n, U, out) → (n, B, out), without forming u.
-
-        u is linear in [Σα s, β] (per head), so u @ W = [Σα s, β] @ A + c with A assembled
-        from the value encoder, the time embedding, the output projection and W: one
-        (H·(obs+D))-wide matmul per sample instead of two U-wide ones. Same function and
-        parameters as `forward(x, refs) @ weight`, hence the same gradients."""
-        if self.encoder != "linear" or refs.shape[0] < 64:
-            # Few rows (acting): assembling A would cost more than forming u.
-            return self.forward(x, refs) @ weight
+    def fold(self, weight: Tensor) -> Folded:
+        """This (linear) aggregator followed by `weight` (U, out) as two linear maps around the
+        attention. The same function and parameters as `forward(x, refs) @ weight`, hence the
+        same gradients."""
         h, dh = self.heads, self.head_dim
-        mixed = self._attend(x, refs)
+        query, query_bias = self._query_fold()
         blocks = self._value_blocks()  # (H, obs + D, dh)
         bias: Tensor = self.v_enc.bias  # type: ignore[assignment]
         if isinstance(self.out, nn.Linear):
             wo = self.out.weight.T.reshape(h, dh, self.ref_dim)  # W_oᵀ's rows per head
-            a = (blocks @ wo).flatten(0, 1) @ weight  # (…, H·(obs + D), out)
-            const = (bias @ self.out.weight.T + self.out.bias) @ weight
+            value = (blocks @ wo).flatten(0, 1) @ weight  # (H·(obs + D), out)
+            value_bias = (bias @ self.out.weight.T + self.out.bias) @ weight
         else:
-            a = (blocks @ weight.unflatten(-2, (h, dh))).flatten(-3, -2)
-            const = bias @ weight
-        return mixed.flatten(1) @ a + const.unsqueeze(-2)
+            value = (blocks @ weight.view(h, dh, -1)).flatten(0, 1)
+            value_bias = bias @ weight
+        return Folded(query, query_bias, value, value_bias)
+
+    def project(self, x: Tensor, refs: Tensor, weight: Tensor) -> Tensor:
+        """u @ weight, the reference vector's contribution to the layer that consumes it, for
+        weight (U, out) → (B, out)."""
+        return project_many(x, refs, [(self, weight)])[0]
 
     def token_attention(self, x: Tensor, refs: Tensor) -> Tensor:
         """Attention over materialised tokens (the textbook computation, before `out`)."""
@@ -145,11 +163,57 @@ class Aggregator(nn.Module):
         return u.reshape(b, self.ref_dim)
 
 
-def with_steps(refs: Tensor, traj_len: int) -> Tensor:
-    """(B, k·D, obs) retrieved states → tokens [s_j, onehot(t_j)]: (B, k·D, obs + D), with t_j the
-    state's step index within its trajectory. Built once per batch and shared by the actor's,
-    the critic's and the target critic's aggregators."""
-    b, n, _ = refs.shape
-    steps = torch.eye(traj_len, dtype=refs.dtype, device=refs.device)
-    steps = steps.repeat(n // traj_len, 1).expand(b, -1, -1)
-    return torch.cat([refs, steps], dim=-1)
+def mix(x: Tensor, refs: Tensor, query: Tensor, query_bias: Tensor, traj_len: int) -> Tensor:
+    """The attention itself, for G heads (of one aggregator or several side by side): per head
+    [Σ_j α_j s_j, β] with β the attention mass of each step index, (B, G, obs + D)."""
+    b, n, obs = refs.shape
+    qk = torch.addmm(query_bias, x, query).view(b, -1, obs + traj_len)  # (B, G, obs + D)
+    g = qk.shape[1]
+    scores = torch.bmm(qk[..., :obs], refs.transpose(1, 2)).view(b, g, -1, traj_len)
+    alpha = torch.softmax((scores + qk[..., None, obs:]).view(b, g, n), dim=-1)
+    mixed = torch.bmm(alpha, refs)  # (B, G, obs)
+    return torch.cat([mixed, alpha.view(b, g, -1, traj_len).sum(2)], dim=-1)
+
+
+def project_many(
+    x: Tensor, refs: Tensor, consumers: Sequence[tuple[Aggregator, Tensor]]
+) -> list[Tensor]:
+    """`agg.project(x, refs, weight)` for each (agg, weight (U, out)), with one attention for
+    all the linear aggregators among them (their heads side by side): the actor's and the
+    critics' aggregators attend from the same [s, skill] to the same retrieved states. Each
+    value side is folded with its weight or goes through u, whichever is cheaper."""
+    out: list[Tensor | None] = [None] * len(consumers)
+    linear = []
+    for i, (agg, weight) in enumerate(consumers):
+        if agg.encoder == "linear":
+            linear.append(i)
+        else:  # token by token
+            out[i] = agg(x, refs) @ weight
+    if not linear:
+        return out  # type: ignore[return-value]
+    aggs = [consumers[i][0] for i in linear]
+    if len({(agg.obs_dim, agg.traj_len) for agg in aggs}) > 1:
+        raise ValueError("aggregators attending to the same states need the same obs_dim and D")
+    b = x.shape[0]
+    folds: list[Folded | None] = [
+        agg.fold(consumers[i][1]) if agg.fold_pays(b, consumers[i][1].shape[-1]) else None
+        for i, agg in zip(linear, aggs, strict=True)
+    ]
+    queries = [f.query_bias if False else None for f in folds]  # placeholder, replaced below
+    del queries
+    qf = [
+        (f.query, f.query_bias) if f is not None else agg._query_fold()
+        for f, agg in zip(folds, aggs, strict=True)
+    ]
+    query = torch.cat([q for q, _ in qf], dim=1)
+    query_bias = torch.cat([c for _, c in qf])
+    z = mix(x, refs, query, query_bias, aggs[0].traj_len)  # (B, Σ heads, obs + D)
+    start = 0
+    for i, agg, f in zip(linear, aggs, folds, strict=True):
+        part = z[:, start : start + agg.heads]
+        start += agg.heads
+        if f is None:
+            out[i] = agg._u(part) @ consumers[i][1]
+        else:
+            out[i] = torch.addmm(f.value_bias, part.flatten(1), f.value)
+    return out  # type: ignore[return-value]

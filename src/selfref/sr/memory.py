@@ -172,10 +172,7 @@ class ReferenceMemory:
         # D rows are zeros: the trajectory that id −1 reads.
         rows = archive + 2 * traj_len - 1
         self.sentinel = archive + traj_len - 1
-        # Each row is a state followed by D zero columns: gathered trajectories become
-        # aggregator tokens [state, one-hot step index] by writing only those columns.
-        self.table = np.zeros((rows, obs_dim + traj_len), np.float32)
-        self.states = self.table[:, :obs_dim]
+        self.states = np.zeros((rows, obs_dim), np.float32)
         self.traj_start = np.full(rows, -1, np.int64)  # per key: its trajectory's first id
         self.episode_last = np.full(rows, -1, np.int64)  # per state: its episode's last id
         self.total = 0  # states ever stored = the next global id
@@ -185,15 +182,13 @@ class ReferenceMemory:
     def _sync_device(self) -> None:
         """Torch views of the archive for gathering inside updates (shared memory on CPU)."""
         if self.device.type == "cpu":
-            self.table_t = torch.from_numpy(self.table)
+            self.states_t = torch.from_numpy(self.states)
         else:
-            self.table_t = torch.as_tensor(self.table, device=self.device)
-        # Row r of `windows` is the D consecutive rows starting at archive row r.
-        width = self.obs_dim + self.traj_len
-        self.windows_t = self.table_t.as_strided(
-            (self.sentinel + 1, self.traj_len * width), (width, 1)
+            self.states_t = torch.as_tensor(self.states, device=self.device)
+        # Row r of `windows` is the D consecutive states starting at archive row r.
+        self.windows_t = self.states_t.as_strided(
+            (self.sentinel + 1, self.traj_len * self.obs_dim), (self.obs_dim, 1)
         )
-        self.steps_t = torch.eye(self.traj_len, device=self.device)
 
     def _refresh_mirror(self) -> None:
         m = self.traj_len - 1
@@ -226,7 +221,7 @@ class ReferenceMemory:
         if self.device.type != "cpu":
             touched = np.concatenate([rows, np.arange(self.capacity, self.sentinel)])
             index = torch.as_tensor(touched, device=self.device)
-            self.table_t[index] = torch.as_tensor(self.table[touched], device=self.device)
+            self.states_t[index] = torch.as_tensor(self.states[touched], device=self.device)
         self.total += n
         new = states[-self.window :]
         evict = max(0, self.searchable + len(new) - self.window)
@@ -273,14 +268,10 @@ class ReferenceMemory:
         return out.reshape(*ids.shape[:-1], -1, self.obs_dim)
 
     def trajectories_t(self, ids: Tensor) -> Tensor:
-        """Batched `trajectories`: (B, k) id tensor → (B, k·D, obs_dim) on device."""
-        return self.tokens_t(ids)[..., : self.obs_dim]
-
-    def tokens_t(self, ids: Tensor) -> Tensor:
-        """The aggregators' input for (B, k) key ids: each trajectory state with the one-hot of
-        its step index, (B, k·D, obs_dim + D) on device. A trajectory is D consecutive archive
-        rows, gathered as one block (unless it lies in an episode shorter than D, whose repeated
-        last state needs the row-by-row path)."""
+        """Batched `trajectories`, what the aggregators attend to: (B, k) key ids → (B, k·D,
+        obs_dim) on device. A trajectory is D consecutive archive rows, gathered as one block
+        (unless it lies in an episode shorter than D, whose repeated last state needs the
+        row-by-row path)."""
         keys = ids.cpu().numpy()
         if not self.readable(keys):
             raise RuntimeError(
@@ -291,13 +282,11 @@ class ReferenceMemory:
         start, last = self.traj_start[rows], self.episode_last[rows]
         if np.any((last - start < self.traj_len - 1) & (keys >= 0)):
             traj = torch.as_tensor(self._rows(self.trajectory_ids(keys)))
-            tokens = self.table_t.index_select(0, traj.reshape(-1).to(self.device))
+            states = self.states_t.index_select(0, traj.reshape(-1).to(self.device))
         else:
             first = torch.as_tensor(np.where(keys >= 0, start % self.capacity, self.sentinel))
-            tokens = self.windows_t.index_select(0, first.reshape(-1).to(self.device))
-        tokens = tokens.view(-1, self.traj_len, self.obs_dim + self.traj_len)
-        tokens[:, :, self.obs_dim :] = self.steps_t
-        return tokens.view(ids.shape[0], -1, self.obs_dim + self.traj_len)
+            states = self.windows_t.index_select(0, first.reshape(-1).to(self.device))
+        return states.view(ids.shape[0], -1, self.obs_dim)
 
     # ---------------------------------------------------------------------------- checkpoints
     def state_dict(self, last: int | None = None) -> dict[str, Any]:

@@ -228,15 +228,15 @@ class SelfReference:
 
     # ------------------------------------------------------------------------------- updates
     def references(self, ids: Tensor | None, batch_size: int, evaluating: bool = False) -> Tensor:
-        """What the aggregators attend to for stored ids: the k·D retrieved states with their
-        step index one-hot, (B, k·D, obs_dim + D) (`ReferenceMemory.tokens_t`); in the `noise`
-        ablation the reference vector itself, N(0, 1) of shape (B, U)."""
+        """What the aggregators attend to for stored ids: the k·D retrieved states, (B, k·D,
+        obs_dim) (`ReferenceMemory.trajectories_t`); in the `noise` ablation the reference
+        vector itself, N(0, 1) of shape (B, U)."""
         if not self.uses_ids:
             gen = self.eval_gen if evaluating else None
             noise = torch.randn(batch_size, self.cfg.ref_dim, generator=gen)
             return noise.to(self.device)
         assert ids is not None
-        return self.memory.tokens_t(ids)
+        return self.memory.trajectories_t(ids)
 
     def requery(self, obs: Tensor, skill: Tensor | None) -> Tensor:
         """`sr.requery`: search again for minibatch states with today's query module."""

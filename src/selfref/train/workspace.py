@@ -28,7 +28,13 @@ from selfref.sr import SRConfig
 from selfref.sr.memory import archive_size
 from selfref.sr.module import ppo_iterations
 from selfref.train.logger import Logger
-from selfref.utils import atomic_torch_save, atomic_write_text, pick_device, set_seed
+from selfref.utils import (
+    atomic_torch_save,
+    atomic_write_text,
+    flush_denormals,
+    pick_device,
+    set_seed,
+)
 
 SNAPSHOT_FORMAT = "selfref-snapshot/1"
 CHECKPOINT_FORMAT = "selfref-checkpoint/1"
@@ -182,6 +188,7 @@ class Workspace:
     def _build(self) -> None:
         cfg = self.cfg
         set_seed(cfg.seed)
+        flush_denormals()  # threads started before keep denormals: cli.main sets it first
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
         torch.set_float32_matmul_precision(cfg.matmul_precision)
