@@ -2,7 +2,8 @@
 
 1. act-time query + retrieval per env step (query-module forward + kNN search + trajectory
    gather + the actor's aggregator), for windows of 10k, 100k and 1M states, per backend;
-2. the SR overhead per DDPG+RND update (same batch, SR off vs on, interleaved repeats);
+2. the SR overhead per DDPG+RND update (same batch, SR off vs on, interleaved repeats), and the
+   matmul FLOPs SR adds to it (their ratio bounds the update's slowdown on a compute-bound CPU);
 3. memory with and without SR at replay capacity 1e6 (the arrays' sizes).
 
     python benchmarks/sr_overhead.py                     # walker and quadruped, ~3 min
@@ -131,7 +132,27 @@ def update_overhead(domain: str, repeats: int) -> dict[str, float]:
     gather = 1e3 * float(np.median(times["on_gather"]))
     # `on` above ran the gather twice (once timed alone); remove the extra one.
     on -= gather
-    return {"update_off_ms": off, "update_on_ms": on, "gather_ms": gather, "ratio": on / off}
+    flops = {name: update_flops(agent, replay.sample(512)) for name, agent in agents.items()}
+    return {
+        "update_off_ms": off,
+        "update_on_ms": on,
+        "gather_ms": gather,
+        "ratio": on / off,
+        "gflop_off": flops["off"] / 1e9,
+        "gflop_on": flops["on"] / 1e9,
+        # What the update ratio would be if SR's extra matmuls ran as fast as the backbone's:
+        # the bound for a compute-bound CPU, whatever the implementation.
+        "flop_ratio": flops["on"] / flops["off"],
+    }
+
+
+def update_flops(agent: Any, batch: Any) -> int:
+    """Matmul FLOPs of one update, forward and backward (torch's FLOP counter)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        agent.update(batch, 10**6, reward_free=True)
+    return int(counter.get_total_flops())
 
 
 def memory_footprint(domain: str, capacity: int) -> dict[str, float]:

@@ -46,6 +46,7 @@ commands:
   pretrain   reward-free pretraining  selfref pretrain agent=rnd domain=walker seed=0
   finetune   finetune on a task     selfref finetune agent=rnd task=walker_run snapshot_ts=100000
   demo       tiny pretrain -> finetune on point_mass_maze (a few minutes on a laptop CPU)
+  bandit     the paper's multi-armed bandit experiment   selfref bandit --out results/bandit
 
 Hydra options work as usual: --help, --cfg job, -m (multirun), hydra.run.dir=...
 """
@@ -140,7 +141,15 @@ def demo_main(argv: Sequence[str]) -> None:
     run_demo(list(argv))
 
 
+def bandit_main(argv: Sequence[str]) -> None:
+    from selfref.bandit import main as bandit
+
+    bandit(argv)
+
+
 COMMANDS: dict[str, Callable[[], None]] = {"pretrain": pretrain_app, "finetune": finetune_app}
+#: Commands with their own argparse options (imported only when used).
+TOOLS: dict[str, Callable[[Sequence[str]], None]] = {"demo": demo_main, "bandit": bandit_main}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -151,12 +160,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     command, rest = args[0], args[1:]
     flush_denormals()  # before torch starts its worker threads, which inherit it
     try:
-        if command == "demo":
-            demo_main(rest)
+        if command in TOOLS:
+            TOOLS[command](rest)
             return
         if command not in COMMANDS:
             raise ConfigError(
-                f"unknown command {command!r}; valid choices: {', '.join([*COMMANDS, 'demo'])}"
+                f"unknown command {command!r}; valid choices: {', '.join([*COMMANDS, *TOOLS])}"
             )
         validate_overrides(command, rest)
     except ConfigError as exc:

@@ -17,6 +17,10 @@ num_train_frames: 100010
 eval_every_frames: 10000
 num_eval_episodes: 10
 snapshots: []
+# Forgetting measures (the paper's policy-change table): KL of the finetuning policy from the
+# frozen pretrained one, and the intrinsic return at forgetting_step steps over the pretraining mean.
+forgetting: false
+forgetting_step: 10000
 run_dir: ${root_dir}/finetune/${task}/${run_name:${agent.name},${sr}}/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}
 
 hydra:

@@ -27,6 +27,7 @@ from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig
 from selfref.sr.memory import archive_size
 from selfref.sr.module import ppo_iterations
+from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
 from selfref.train.logger import Logger
 from selfref.utils import (
     atomic_torch_save,
@@ -179,6 +180,12 @@ class Workspace:
                 self.snapshot_file, self.agent_name, self.domain, cfg.ddpg.hidden_dim, self.sr_cfg
             )
             self.pretrain_frames = int(self.snapshot["frames"])
+        self.forgetting = bool(cfg.get("forgetting", False))
+        if self.forgetting and self.snapshot is None:
+            raise ConfigError(
+                "forgetting=true measures the change from a pretrained policy; "
+                f"agent={self.agent_name} finetunes from scratch (choose a URL method)"
+            )
         self.tag = (
             f"[{self.phase} {self.task if not self.pretrain else self.domain} "
             f"{self.run_name} s{cfg.seed}]"
@@ -231,6 +238,15 @@ class Workspace:
                     f"snapshot {self.snapshot_file} does not fit agent={self.agent_name} with "
                     f"these agent.* settings (pretrain and finetune with the same ones): {first}"
                 ) from None
+        # Forgetting measures (selfref.train.forgetting): pretraining always tracks the mean
+        # intrinsic return its snapshots carry; finetuning measures against it on request.
+        self.intrinsic: IntrinsicReturn | None = None
+        self.drift: PolicyDrift | None = None
+        self.forgetting_at: dict[str, Any] | None = None  # the episode at forgetting_step
+        if self.agent.method is not None and (self.pretrain or self.forgetting):
+            self.intrinsic = IntrinsicReturn(_side_effect_free(self.agent), self.device)
+        if self.forgetting:
+            self.drift = PolicyDrift(self.agent.actor)  # the actor as the snapshot left it
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
@@ -277,6 +293,8 @@ class Workspace:
                 "hidden_dim": self.agent.hidden_dim,
                 "sr": self.sr_cfg.to_dict() if self.sr_cfg.enabled else False,
                 "state": self.agent.snapshot_state_dict(),
+                # The mean intrinsic return of the pretraining episodes so far (forgetting.py).
+                "intrinsic_return": self.intrinsic.mean if self.intrinsic is not None else None,
             },
             path,
         )
@@ -296,6 +314,11 @@ class Workspace:
                 "saved_snapshots": list(self.saved_snapshots),
                 "next_eval_frame": self.next_eval_frame,
                 "last_eval": self.last_eval,
+                "forgetting": {
+                    "intrinsic": self.intrinsic.state_dict() if self.intrinsic else None,
+                    "drift": self.drift.state_dict() if self.drift else None,
+                    "at": self.forgetting_at,
+                },
                 "rng": {
                     "torch": torch.get_rng_state(),
                     "numpy": np.random.get_state(legacy=False),
@@ -333,6 +356,12 @@ class Workspace:
         self.saved_snapshots = list(ckpt["saved_snapshots"])
         self.next_eval_frame = ckpt["next_eval_frame"]
         self.last_eval = ckpt["last_eval"]
+        probes = ckpt.get("forgetting") or {}
+        if self.intrinsic is not None and probes.get("intrinsic"):
+            self.intrinsic.load_state_dict(probes["intrinsic"])
+        if self.drift is not None and probes.get("drift"):
+            self.drift.load_state_dict(probes["drift"])
+        self.forgetting_at = probes.get("at")
         rng = ckpt["rng"]
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
@@ -447,6 +476,8 @@ class Workspace:
                 time_step.observation, meta, c.global_step, False, sr_keys=keys.get("sr_keys")
             )
             t1 = clock()
+            if self.drift is not None:
+                self._measure_drift(time_step.observation, meta, keys.get("sr_keys"))
             next_step = self.env.step(action)
             t2 = clock()
             replay.add(
@@ -461,6 +492,10 @@ class Workspace:
                         next_step.reward,
                         next_step.last(),
                     )
+                )
+            if self.intrinsic is not None:
+                self.intrinsic.add(
+                    time_step.observation, action, next_step.observation, meta.get("skill")
                 )
             episode_reward += next_step.reward
             episode_step += 1
@@ -488,6 +523,7 @@ class Workspace:
                 replay.end_episode(time_step.observation, **meta, **keys)
                 if method is not None:
                     method.observe_episode(meta, episode_reward)
+                self._end_episode_probes(c.global_step > seed_steps)
                 c.global_episode += 1
                 frame = self.global_frame
                 row = self.logger.log(
@@ -515,6 +551,58 @@ class Workspace:
                 episode_reward, episode_step = 0.0, 0
                 if sr is not None:
                     sr.begin_episode()
+
+    def _measure_drift(
+        self, obs: np.ndarray, meta: dict[str, np.ndarray], sr_keys: np.ndarray | None
+    ) -> None:
+        """KL of this step's policy from the pretrained one. It runs on a forked RNG: measuring
+        must not change the run (the `noise` ablation draws its reference vector anew)."""
+        assert self.drift is not None
+        agent = self.agent
+        devices = [self.device.index or 0] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
+            refs = None
+            if self.sr is not None:
+                ids = None if sr_keys is None else torch.as_tensor(sr_keys)[None]
+                refs = self.sr.references(ids, 1)
+            std = agent.stddev(self.counters.global_step)
+            self.drift.step(agent.actor, obs_t, agent._skill_tensor(meta), refs, std)
+
+    def _end_episode_probes(self, after_seed_frames: bool) -> None:
+        metrics: dict[str, float] = {}
+        if self.intrinsic is not None:
+            devices = [self.device.index or 0] if self.device.type == "cuda" else []
+            with torch.random.fork_rng(devices=devices):
+                value = self.intrinsic.end_episode(count=self.pretrain and after_seed_frames)
+            if value is not None:
+                metrics["train/intr_return"] = value
+                step = self.counters.global_step
+                due = self.forgetting and step >= self.cfg.forgetting_step
+                if due and self.forgetting_at is None:
+                    self.forgetting_at = {"step": step, "intr_return": value}
+        if self.drift is not None:
+            kl = self.drift.end_episode()
+            if kl is not None:
+                metrics["forget/kl"] = kl
+        self.logger.add_metrics(metrics)
+
+    def _forgetting_result(self) -> dict[str, Any]:
+        """The paper's policy-change pair: mean KL over finetuning, and the intrinsic return of
+        the episode at `forgetting_step` over the snapshot's mean pretraining one."""
+        assert self.drift is not None and self.snapshot is not None
+        pretrain_mean = self.snapshot.get("intrinsic_return")
+        at = self.forgetting_at or {}
+        value = at.get("intr_return")
+        return {
+            "kl_mean": self.drift.mean,
+            "intr_return_step": at.get("step"),
+            "intr_return": value,
+            "pretrain_intr_return": pretrain_mean,
+            "intr_return_norm": (
+                value / pretrain_mean if value is not None and pretrain_mean else None
+            ),
+        }
 
     def _finish(self) -> dict[str, Any]:
         frame = self.global_frame
@@ -553,6 +641,8 @@ class Workspace:
             "eval_returns": self.last_eval["returns"],
             "snapshot": str(self.snapshot_file) if self.snapshot_file else None,
         }
+        if self.forgetting:
+            result["forgetting"] = self._forgetting_result()
         atomic_write_text(self.done_file, json.dumps(result, indent=2) + "\n")
         print(
             f"{self.tag} done: score {result['score']:.1f}, result in {self.done_file}", flush=True

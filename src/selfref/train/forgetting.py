@@ -1,0 +1,118 @@
+"""How much finetuning forgets of pretraining: the paper's policy-change measures.
+
+Two numbers per finetuning run (paper, "Alleviation of Unlearning of PT Policy" and its table):
+
+* **KL from the pretrained policy**, averaged over every finetuning step: both policies are
+  DDPG's Gaussian N(μ(s), σ²) with the run's exploration σ, so KL = ‖μ_FT(s) − μ_PT(s)‖² / 2σ²,
+  with μ_PT the actor frozen as the snapshot left it. With Self-Reference both actors read the
+  references the finetuning agent retrieved for s (the frozen policy has no retrieval of its own).
+* **Intrinsic return at 10k finetuning steps over the average pretraining intrinsic return**: the
+  intrinsic return of an episode is the sum of the method's reward over its transitions, computed
+  when it ends (by the reward model of that moment: the snapshot's, in finetuning). Pretraining
+  averages it over the episodes that end after the seed frames and stores it in each snapshot.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from selfref.agents.ddpg import Actor
+from selfref.replay import Batch
+
+
+class IntrinsicReturn:
+    """Collects an episode's transitions; at its end, sums the method's reward over them."""
+
+    def __init__(self, reward_fn: Callable[[Batch], Tensor], device: torch.device) -> None:
+        self.reward_fn, self.device = reward_fn, device
+        self._steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
+        #: Over the episodes counted with `end_episode(count=True)`.
+        self.total, self.episodes = 0.0, 0
+
+    def add(
+        self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, skill: np.ndarray | None
+    ) -> None:
+        self._steps.append((obs, action, next_obs, skill))
+
+    def end_episode(self, count: bool = True) -> float | None:
+        """The finished episode's intrinsic return (None if it had no steps)."""
+        steps, self._steps = self._steps, []
+        if not steps:
+            return None
+
+        def t(i: int) -> Tensor:
+            return torch.as_tensor(np.stack([s[i] for s in steps]), device=self.device)
+
+        n = len(steps)
+        extras = {"skill": t(3)} if steps[0][3] is not None else {}
+        batch = Batch(
+            obs=t(0),
+            action=t(1),
+            reward=torch.zeros(n, 1, device=self.device),
+            discount=torch.ones(n, 1, device=self.device),
+            next_obs=t(2),
+            extras=extras,
+            next_extras=dict(extras),
+        )
+        with torch.no_grad():
+            value = float(self.reward_fn(batch).sum())
+        if count:
+            self.total += value
+            self.episodes += 1
+        return value
+
+    @property
+    def mean(self) -> float | None:
+        return self.total / self.episodes if self.episodes else None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"total": self.total, "episodes": self.episodes}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.total, self.episodes = float(state["total"]), int(state["episodes"])
+
+
+class PolicyDrift:
+    """KL of the finetuning policy from the frozen pretrained one, step by step."""
+
+    def __init__(self, actor: Actor) -> None:
+        self.frozen = copy.deepcopy(actor).requires_grad_(False).eval()
+        self.total, self.steps = 0.0, 0
+        self.episode_total, self.episode_steps = 0.0, 0
+
+    def step(
+        self, actor: Actor, obs: Tensor, skill: Tensor | None, refs: Tensor | None, std: float
+    ) -> float:
+        with torch.inference_mode():
+            gap = actor(obs, skill, refs) - self.frozen(obs, skill, refs)
+            kl = float(gap.square().sum()) / (2.0 * std**2)
+        self.total += kl
+        self.steps += 1
+        self.episode_total += kl
+        self.episode_steps += 1
+        return kl
+
+    def end_episode(self) -> float | None:
+        """The finished episode's mean KL."""
+        if not self.episode_steps:
+            return None
+        mean = self.episode_total / self.episode_steps
+        self.episode_total, self.episode_steps = 0.0, 0
+        return mean
+
+    @property
+    def mean(self) -> float | None:
+        return self.total / self.steps if self.steps else None
+
+    def state_dict(self) -> dict[str, Any]:
+        # The frozen actor is the snapshot's, which the run reloads; only the sums travel.
+        return {"total": self.total, "steps": self.steps}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.total, self.steps = float(state["total"]), int(state["steps"])

@@ -1,0 +1,119 @@
+"""Forgetting measures: the KL from the frozen pretrained policy and the normalised intrinsic
+return (selfref.train.forgetting), in isolation and through real tiny runs."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from conftest import TINY, compose_cfg
+
+from selfref.agents.ddpg import Actor
+from selfref.errors import ConfigError
+from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
+from selfref.train.workspace import Workspace
+
+MAZE = "point_mass_maze"
+TASK = "point_mass_maze_reach_top_left"
+EPISODE = ["action_repeat=2"]  # 500-step episodes
+PRE = [f"domain={MAZE}", "num_train_frames=2000", "snapshots=[2000]", *EPISODE]
+FIN = [
+    f"task={TASK}",
+    "num_train_frames=2000",
+    "snapshot_ts=2000",
+    "eval_every_frames=1000",
+    "num_eval_episodes=1",
+    *EPISODE,
+]
+
+
+def test_policy_drift_is_the_gaussian_kl_step_by_step():
+    torch.manual_seed(0)
+    actor = Actor(4, 3, 16)
+    drift = PolicyDrift(actor)
+    with torch.no_grad():  # finetuning moves the live actor away from the frozen copy
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    obs = torch.randn(5, 1, 4)
+    std = 0.2
+    want = []
+    for o in obs:
+        with torch.no_grad():
+            ft = torch.distributions.Normal(actor(o), std)
+            pt = torch.distributions.Normal(drift.frozen(o), std)
+        want.append(float(torch.distributions.kl_divergence(ft, pt).sum()))
+        assert drift.step(actor, o, None, None, std) == pytest.approx(want[-1], rel=1e-5)
+    assert drift.end_episode() == pytest.approx(np.mean(want), rel=1e-5)
+    assert drift.end_episode() is None  # nothing since
+    assert drift.mean == pytest.approx(np.mean(want), rel=1e-5)
+    assert all(not p.requires_grad for p in drift.frozen.parameters())
+
+
+def test_intrinsic_return_sums_the_reward_over_the_episode():
+    # A reward whose value we know: the first coordinate of the next state.
+    probe = IntrinsicReturn(lambda b: b.next_obs[:, :1], torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    episodes = [rng.standard_normal((n, 3)).astype(np.float32) for n in (4, 6, 5)]
+    got = []
+    for i, states in enumerate(episodes):
+        for s, s2 in itertools.pairwise(states):
+            probe.add(s, np.zeros(2, np.float32), s2, None)
+        got.append(probe.end_episode(count=i > 0))  # the first is "before the seed frames"
+    want = [float(states[1:, 0].sum()) for states in episodes]
+    assert got == pytest.approx(want, rel=1e-6)
+    assert probe.episodes == 2
+    assert probe.mean == pytest.approx(np.mean(want[1:]), rel=1e-6)
+    assert probe.end_episode() is None
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("forgetting")
+    cfg = compose_cfg("pretrain", ["agent=rnd", f"root_dir={root}", *PRE, *TINY])
+    Workspace(cfg, cfg.run_dir).run()
+    return root
+
+
+def _finetune(root: Path, *extra: str) -> tuple[dict, pd.DataFrame]:
+    cfg = compose_cfg("finetune", ["agent=rnd", f"root_dir={root}", *FIN, *TINY, *extra])
+    Workspace(cfg, cfg.run_dir).run()
+    run = Path(cfg.run_dir)
+    return json.loads((run / "result.json").read_text()), pd.read_csv(run / "train.csv")
+
+
+def test_pretraining_logs_intrinsic_returns_and_snapshots_their_mean(pretrained):
+    run = pretrained / "pretrain" / MAZE / "rnd" / "seed0"
+    train = pd.read_csv(run / "train.csv")
+    assert len(train) == 2 and np.isfinite(train["train/intr_return"]).all()
+    snap = torch.load(run / "snapshots" / "snapshot_2000.pt", weights_only=True)
+    # Seed frames (500) end inside the first episode, so both episodes count.
+    assert snap["intrinsic_return"] == pytest.approx(train["train/intr_return"].mean(), rel=1e-6)
+
+
+def test_finetuning_measures_forgetting_without_changing_the_run(pretrained, tmp_path):
+    result, train = _finetune(pretrained, "forgetting=true", "forgetting_step=500")
+    f = result["forgetting"]
+    assert f["kl_mean"] > 0 and np.isfinite(f["kl_mean"])
+    # Episode means of the step KLs (500 steps each) average to the run's mean.
+    assert f["kl_mean"] == pytest.approx(train["forget/kl"].mean(), rel=1e-6)
+    # The first episode ends at step 500 = forgetting_step.
+    assert f["intr_return_step"] == 500
+    assert f["intr_return"] == pytest.approx(train["train/intr_return"].iloc[0], rel=1e-6)
+    snap = torch.load(result["snapshot"], weights_only=True)
+    assert f["pretrain_intr_return"] == pytest.approx(snap["intrinsic_return"])
+    assert f["intr_return_norm"] == pytest.approx(f["intr_return"] / snap["intrinsic_return"])
+    # Measuring runs on forked RNG streams: the same run without it scores identically.
+    plain, _ = _finetune(pretrained, f"hydra.run.dir={tmp_path}", f"run_dir={tmp_path / 'plain'}")
+    assert "forgetting" not in plain
+    assert plain["eval_returns"] == result["eval_returns"]
+
+
+def test_forgetting_needs_a_pretrained_policy(tmp_path):
+    cfg = compose_cfg("finetune", ["agent=ddpg", f"root_dir={tmp_path}", *FIN, "forgetting=true"])
+    with pytest.raises(ConfigError, match=r"forgetting=true .* agent=ddpg"):
+        Workspace(cfg, cfg.run_dir)
