@@ -23,7 +23,7 @@ from selfref.errors import ConfigError
 from selfref.replay import ReplayBuffer
 from selfref.sr import Aggregator, PPOConfig, QueryModule, ReferenceMemory, SelfReference, SRConfig
 from selfref.sr.aggregate import mix, project_many
-from selfref.sr.memory import archive_size
+from selfref.sr.memory import archive_size, top_k
 
 CPU = torch.device("cpu")
 OBS, ACT = 6, 2
@@ -98,6 +98,10 @@ def test_backends_match_brute_force_cosine_search_incl_eviction(backend):
         want = brute_knn(all_states[lo:], lo, queries, min(k, total - lo))
         for row, expected in zip(ids, want, strict=True):
             assert set(row[row >= 0].tolist()) == expected
+        # One query at a time, as at act time (the torch backend splits its scan in halves).
+        for query, expected in zip(queries, want, strict=True):
+            row = mem.search(query[None], k)[0][0]
+            assert set(row[row >= 0].tolist()) == expected
         # The reported scores are the cosines of the returned ids.
         q_n = queries / np.linalg.norm(queries, axis=1, keepdims=True)
         for qi in range(len(queries)):
@@ -106,6 +110,15 @@ def test_backends_match_brute_force_cosine_search_incl_eviction(backend):
             s_n = s / np.linalg.norm(s, axis=1, keepdims=True)
             np.testing.assert_allclose(scores[qi][valid], s_n @ q_n[qi], atol=1e-5)
     assert len(all_states) > 2 * window  # eviction happened several times
+
+
+@pytest.mark.parametrize("n", [40, 41, 1001])
+def test_split_top_k_equals_topk(n):
+    scores = torch.randn(1, n, generator=torch.Generator().manual_seed(n))
+    got_v, got_i = top_k(scores, 10)
+    want = torch.sort(scores[0], descending=True)
+    torch.testing.assert_close(got_v[0], want.values[:10])
+    assert got_i[0].tolist() == want.indices[:10].tolist()
 
 
 @pytest.mark.parametrize("backend", ["faiss", "torch"])

@@ -96,30 +96,50 @@ class FaissBackend:
 
 class TorchBackend:
     """Matmul + `torch.topk` on `device`; on this project's 2-core CPU it answers one query over
-    100k keys ~2× faster than Faiss's flat scan (BLAS gemv vs one thread; see docs/sr.md)."""
+    100k keys ~2× faster than Faiss's flat scan (BLAS vs one thread; see docs/sr.md). The keys
+    are kept transposed, (dim, n): one query is then a row times a contiguous matrix, which
+    BLAS runs ~1.8× faster here than against the transpose of row-major keys."""
 
     def __init__(self, dim: int, device: torch.device) -> None:
         self.dim, self.device = dim, device
         self.reset()
 
     def reset(self) -> None:
-        self.keys = torch.zeros((0, self.dim), device=self.device)
+        self.keys_t = torch.zeros((self.dim, 0), device=self.device)
 
     def append(self, keys: np.ndarray, evict: int) -> None:
-        new = torch.as_tensor(keys, device=self.device)
-        self.keys = torch.cat([self.keys[evict:], new])
+        new = torch.as_tensor(keys, device=self.device).T
+        self.keys_t = torch.cat([self.keys_t[:, evict:], new], dim=1)
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         q = torch.as_tensor(np.ascontiguousarray(queries, np.float32), device=self.device)
-        n = self.keys.shape[0]
+        n = self.keys_t.shape[1]
         if n == 0:
             return np.full((len(q), k), -np.inf, np.float32), np.full((len(q), k), -1, np.int64)
-        scores, pos = torch.topk(q @ self.keys.T, min(k, n), dim=1)
+        scores, pos = top_k(q @ self.keys_t, min(k, n))
         if k > n:  # pad like Faiss: label −1
             pad = k - n
             scores = torch.cat([scores, scores.new_full((len(q), pad), -torch.inf)], dim=1)
             pos = torch.cat([pos, pos.new_full((len(q), pad), -1)], dim=1)
         return scores.cpu().numpy(), pos.cpu().numpy()
+
+
+def top_k(scores: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """`torch.topk(scores, k, dim=1)`, with a single row split in two halves first: topk runs
+    rows in parallel but each row on one thread, so one query's scan over the window would
+    leave the second core idle. The best k overall are among the two halves' best k."""
+    nq, n = scores.shape
+    if nq > 1 or n < 4 * k:
+        return torch.topk(scores, k, dim=1)
+    half = n // 2
+    values, pos = torch.topk(scores[:, : 2 * half].view(2, half), k, dim=1)
+    pos = pos + torch.tensor([[0], [half]], device=scores.device)
+    values, pos = values.view(1, -1), pos.view(1, -1)
+    if n % 2:  # the odd one out is a candidate too
+        values = torch.cat([values, scores[:, -1:]], dim=1)
+        pos = torch.cat([pos, pos.new_full((1, 1), n - 1)], dim=1)
+    best, j = torch.topk(values, k, dim=1)
+    return best, pos.gather(1, j)
 
 
 def make_backend(name: str, dim: int, device: torch.device) -> SearchBackend:
