@@ -46,6 +46,7 @@ commands:
   pretrain   reward-free pretraining  selfref pretrain agent=rnd domain=walker seed=0
   finetune   finetune on a task     selfref finetune agent=rnd task=walker_run snapshot_ts=100000
   demo       tiny pretrain -> finetune on point_mass_maze (a few minutes on a laptop CPU)
+  report     IQM, optimality gap, profiles, tables, report.html   selfref report runs/
   bandit     the paper's multi-armed bandit experiment   selfref bandit --out results/bandit
 
 Hydra options work as usual: --help, --cfg job, -m (multirun), hydra.run.dir=...
@@ -147,9 +148,19 @@ def bandit_main(argv: Sequence[str]) -> None:
     bandit(argv)
 
 
+def report_main(argv: Sequence[str]) -> None:
+    from selfref.report import main as report
+
+    report(argv)
+
+
 COMMANDS: dict[str, Callable[[], None]] = {"pretrain": pretrain_app, "finetune": finetune_app}
 #: Commands with their own argparse options (imported only when used).
-TOOLS: dict[str, Callable[[Sequence[str]], None]] = {"demo": demo_main, "bandit": bandit_main}
+TOOLS: dict[str, Callable[[Sequence[str]], None]] = {
+    "demo": demo_main,
+    "report": report_main,
+    "bandit": bandit_main,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -630,6 +630,8 @@ class Workspace:
         assert self.last_eval is not None
         result = {
             "agent": self.agent_name,
+            "run_name": self.run_name,  # agent + SR tag: tells ablations apart (selfref report)
+            "hidden_dim": int(self.cfg.ddpg.hidden_dim),
             "sr": self.sr_cfg.enabled,
             "sr_mode": self.sr_cfg.mode if self.sr_cfg.enabled else None,
             "domain": self.domain,

@@ -1,0 +1,444 @@
+"""`selfref report`: statistics against rliable called directly, the table against hand-computed
+means and standard errors, normalisation against URLB's expert numbers, and the listing of missing
+or partial runs."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rliable import library as rly
+from rliable import metrics
+
+from selfref.report import build_report, main, normalised
+
+REPS = 200
+SEED = 7
+
+#: URLB expert scores (DDPG from scratch, 2M frames), typed from the URLB issue tracker's table.
+EXPERT = {
+    "walker_stand": 984,
+    "walker_walk": 971,
+    "walker_run": 796,
+    "walker_flip": 799,
+    "quadruped_walk": 866,
+    "quadruped_run": 888,
+    "quadruped_stand": 920,
+    "quadruped_jump": 888,
+    "jaco_reach_top_left": 191,
+    "jaco_reach_top_right": 223,
+    "jaco_reach_bottom_left": 193,
+    "jaco_reach_bottom_right": 203,
+}
+
+MAZE = "point_mass_maze_reach_top_left"
+#: The report's column order: domains in URLB order, tasks alphabetical within a domain.
+NORMALISED_TASKS = ["walker_run", "walker_stand", "quadruped_walk", "jaco_reach_top_left"]
+
+#: (agent, sr) -> task -> scores of seeds 0, 1, 2; every normalised score is below 1.
+SCORES: dict[tuple[str, bool], dict[str, list[float]]] = {
+    ("rnd", False): {
+        "walker_run": [300.0, 330.0, 390.0],
+        "walker_stand": [900.0, 930.0, 960.0],
+        "quadruped_walk": [600.0, 650.0, 700.0],
+        "jaco_reach_top_left": [100.0, 120.0, 140.0],
+        MAZE: [500.0, 520.0, 540.0],
+    },
+    ("rnd", True): {
+        "walker_run": [420.0, 480.0, 450.0],
+        "walker_stand": [950.0, 940.0, 970.0],
+        "quadruped_walk": [610.0, 580.0, 760.0],
+        "jaco_reach_top_left": [150.0, 170.0, 130.0],
+        MAZE: [610.0, 590.0, 700.0],
+    },
+}
+
+
+def write_result(
+    root: Path,
+    agent: str,
+    sr: bool,
+    task: str,
+    seed: int,
+    score: float,
+    frames: int = 100_000,
+    mode: str = "query",
+) -> Path:
+    """A finetune result.json as the workspace writes it, in the workspace's directory layout."""
+    domain = "point_mass_maze" if task.startswith("point_mass_maze") else task.split("_")[0]
+    run = root / "finetune" / task / (agent + ("_sr" if sr else "")) / f"pt{frames}" / f"seed{seed}"
+    run.mkdir(parents=True, exist_ok=True)
+    result = {
+        "agent": agent,
+        "sr": sr,
+        "sr_mode": mode if sr else None,
+        "domain": domain,
+        "task": task,
+        "seed": seed,
+        "pretrain_frames": frames,
+        "finetune_frames": 100_010,
+        "score": score,
+        "eval_returns": [score] * 10,
+        "snapshot": f"/runs/pretrain/{domain}/{agent}/seed{seed}/snapshots/snapshot_{frames}.pt",
+    }
+    (run / "result.json").write_text(json.dumps(result, indent=2))
+    return run
+
+
+def write_dataset(root: Path) -> Path:
+    for (agent, sr), tasks in SCORES.items():
+        for task, scores in tasks.items():
+            for seed, score in enumerate(scores):
+                write_result(root, agent, sr, task, seed, score)
+    return root
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def run_report(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    main([*args, "--reps", str(REPS), "--seed", str(SEED)])
+    return capsys.readouterr().out
+
+
+def rliable_reference(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """rliable called directly: IQM, optimality gap (γ=1), mean, median on one bootstrap."""
+
+    def aggregates(x: np.ndarray) -> np.ndarray:
+        return np.array(
+            [
+                metrics.aggregate_iqm(x),
+                metrics.aggregate_optimality_gap(x, gamma=1),
+                metrics.aggregate_mean(x),
+                metrics.aggregate_median(x),
+            ]
+        )
+
+    np.random.seed(SEED)  # rliable's stratified bootstrap draws from numpy's global RNG
+    point, interval = rly.get_interval_estimates({"m": matrix}, aggregates, reps=REPS)
+    return point["m"], interval["m"]
+
+
+def hand_matrix(agent: str, sr: bool, tasks: list[str]) -> np.ndarray:
+    """(seeds × tasks) of expert-normalised scores, from the typed tables above."""
+    return np.array(
+        [[SCORES[(agent, sr)][t][s] / EXPERT[t] for t in tasks] for s in range(3)], dtype=float
+    )
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = write_dataset(tmp_path_factory.mktemp("runs"))
+    main([str(root), "--reps", str(REPS), "--seed", str(SEED)])
+    return root / "report"
+
+
+def test_normalisation_uses_urlb_expert_scores():
+    for task, expert in EXPERT.items():
+        assert normalised(task, 500.0) == pytest.approx(500.0 / expert)
+    assert normalised(MAZE, 500.0) is None
+
+
+def test_scores_csv_normalises_by_expert(report_dir: Path):
+    rows = {(r["method"], r["task"]): r for r in read_csv(report_dir / "scores.csv")}
+    stand = rows[("RND", "walker_stand")]
+    assert float(stand["expert"]) == 984
+    assert float(stand["normalised_mean"]) == pytest.approx(930.0 / 984)
+    maze = rows[("RND+SR", MAZE)]
+    assert maze["expert"] == maze["normalised_mean"] == maze["normalised_se"] == ""
+    assert float(maze["mean"]) == pytest.approx(1900.0 / 3)  # un-normalised, still in the table
+
+
+def test_table_mean_and_standard_error(report_dir: Path):
+    rows = {(r["method"], r["task"]): r for r in read_csv(report_dir / "scores.csv")}
+    run = rows[("RND", "walker_run")]  # 300, 330, 390: deviations -40, -10, 50
+    assert float(run["mean"]) == pytest.approx(340.0)
+    # sample variance (1600 + 100 + 2500) / 2 = 2100; SE = sqrt(2100 / 3) = sqrt(700)
+    assert float(run["se"]) == pytest.approx(math.sqrt(700.0))
+    assert run["n"] == "3" and run["seeds"] == "0 1 2"
+    jaco = rows[("RND+SR", "jaco_reach_top_left")]  # 150, 170, 130: std 20, SE 20 / sqrt(3)
+    assert float(jaco["mean"]) == pytest.approx(150.0)
+    assert float(jaco["se"]) == pytest.approx(20.0 / math.sqrt(3))
+
+    table = (report_dir / "scores.md").read_text()
+    assert re.search(r"\| RND \| 340 ± 26 \| 930 ± 17 \|", table), table  # sqrt(300)=17.3
+    latex = (report_dir / "scores.tex").read_text()
+    assert r"RND+SR & 450 $\pm$ 17" in latex  # 420, 480, 450: std 30, SE 17.3
+    assert r"\multicolumn{2}{c|}{Walker}" in latex and "Top Left" in latex
+    # baselines first, then +SR, as in the paper's table
+    assert latex.index("\nRND &") < latex.index("\nRND+SR &")
+
+
+def test_aggregates_match_rliable(report_dir: Path):
+    rows = read_csv(report_dir / "aggregates.csv")
+    for sr, method in ((False, "RND"), (True, "RND+SR")):
+        for scope, tasks in (
+            ("all", NORMALISED_TASKS),
+            ("walker", ["walker_run", "walker_stand"]),
+            ("jaco", ["jaco_reach_top_left"]),
+        ):
+            matrix = hand_matrix("rnd", sr, tasks)
+            point, interval = rliable_reference(matrix)
+            got = {r["metric"]: r for r in rows if r["scope"] == scope and r["method"] == method}
+            assert list(got) == ["IQM", "Optimality gap", "Mean", "Median"]
+            for i, name in enumerate(got):
+                assert float(got[name]["estimate"]) == pytest.approx(point[i], abs=1e-12)
+                assert float(got[name]["ci_low"]) == pytest.approx(interval[0, i], abs=1e-12)
+                assert float(got[name]["ci_high"]) == pytest.approx(interval[1, i], abs=1e-12)
+                assert got[name]["n_tasks"] == str(len(tasks)) and got[name]["n_seeds"] == "3"
+    # point estimates from first principles too: 12 values, IQM = mean of the middle 6
+    x = hand_matrix("rnd", False, NORMALISED_TASKS)
+    got = {
+        r["metric"]: float(r["estimate"])
+        for r in rows
+        if (r["scope"], r["method"]) == ("all", "RND")
+    }
+    assert got["IQM"] == pytest.approx(np.sort(x.ravel())[3:9].mean())
+    assert got["Mean"] == pytest.approx(x.mean())
+    assert got["Median"] == pytest.approx(np.median(x.mean(axis=0)))
+    assert got["Optimality gap"] == pytest.approx(1.0 - x.mean())  # all scores are below 1
+
+
+def test_performance_profiles_match_rliable(report_dir: Path):
+    rows = [r for r in read_csv(report_dir / "profiles.csv") if r["scope"] == "all"]
+    taus = np.linspace(0.0, 1.0, 101)  # every normalised score is below 1
+    for sr, method in ((False, "RND"), (True, "RND+SR")):
+        mine = [r for r in rows if r["method"] == method]
+        np.testing.assert_allclose([float(r["tau"]) for r in mine], taus)
+        matrix = hand_matrix("rnd", sr, NORMALISED_TASKS)
+        np.random.seed(SEED)
+        profile, band = rly.create_performance_profile({"m": matrix}, taus, reps=REPS)
+        np.testing.assert_allclose([float(r["fraction"]) for r in mine], profile["m"])
+        np.testing.assert_allclose([float(r["ci_low"]) for r in mine], band["m"][0])
+        np.testing.assert_allclose([float(r["ci_high"]) for r in mine], band["m"][1])
+        expected = [(matrix > tau).mean() for tau in taus]  # fraction of runs above τ
+        np.testing.assert_allclose([float(r["fraction"]) for r in mine], expected)
+
+
+def test_point_mass_maze_is_reported_raw_and_left_out_of_aggregates(report_dir: Path):
+    scopes = {r["scope"] for r in read_csv(report_dir / "aggregates.csv")}
+    assert scopes == {"all", "walker", "quadruped", "jaco"}
+    md = (report_dir / "report.md").read_text()
+    assert f"No published expert score for {MAZE}" in md
+    assert MAZE in (report_dir / "scores.md").read_text()
+
+
+def test_html_is_self_contained_and_embeds_every_plot(report_dir: Path):
+    page = (report_dir / "report.html").read_text()
+    pngs = sorted(p.name for p in report_dir.glob("*.png"))
+    assert {"aggregates_all.png", "aggregates_walker.png", "profiles.png", "tasks.png"} <= set(pngs)
+    for png in pngs:
+        assert (report_dir / png.replace(".png", ".pdf")).read_bytes().startswith(b"%PDF")
+    sources = re.findall(r'src="([^"]*)"', page)
+    assert len(sources) == len(pngs)
+    embedded = set()
+    for src in sources:
+        assert src.startswith("data:image/png;base64,")
+        data = base64.b64decode(src.split(",", 1)[1])
+        assert data.startswith(b"\x89PNG\r\n\x1a\n")
+        embedded.add(data)
+    assert embedded == {(report_dir / png).read_bytes() for png in pngs}
+    assert "<table>" in page and "340 ± 26" in page and "Missing or partial" in page
+
+
+def test_common_seeds_form_the_matrix_and_the_rest_is_listed(tmp_path: Path, capsys):
+    scores = {"walker_stand": [900.0, 950.0, 700.0], "walker_run": [300.0, 500.0]}
+    for task, values in scores.items():
+        for seed, score in enumerate(values):
+            write_result(tmp_path, "icm", False, task, seed, score)
+            write_result(tmp_path, "icm", True, task, seed, score + 10)
+    write_result(tmp_path, "icm", True, "walker_run", 2, 400.0)  # SR has all three seeds
+    out = run_report(capsys, str(tmp_path))
+
+    rows = read_csv(tmp_path / "report" / "aggregates.csv")
+    iqm = {r["method"]: r for r in rows if r["scope"] == "walker" and r["metric"] == "IQM"}
+    assert iqm["ICM"]["n_seeds"] == "2" and iqm["ICM+SR"]["n_seeds"] == "3"
+    # seeds 0 and 1 only; columns walker_run, walker_stand
+    matrix = np.array([[300 / 796, 900 / 984], [500 / 796, 950 / 984]])
+    point, interval = rliable_reference(matrix)
+    assert float(iqm["ICM"]["estimate"]) == pytest.approx(point[0])
+    assert float(iqm["ICM"]["ci_low"]) == pytest.approx(interval[0, 0])
+    assert "[partial] ICM on walker_run: 2 seed(s) where other methods have up to 3" in out
+    assert "missing seeds 2" in out
+    assert (
+        "[partial] ICM: seed(s) 2 not on every task, left out of the aggregate over walker" in out
+    )
+    md = (tmp_path / "report" / "scores.md").read_text()
+    assert "400 ± 100 (n=2)" in md  # 300, 500: std 100·√2, SE 100
+    assert "850 ± 76" in md  # ICM walker_stand, 3 seeds: variance 35000 / 2, SE 76.4
+
+
+def test_missing_and_partial_runs_are_listed(tmp_path: Path, capsys):
+    for seed in range(2):
+        write_result(tmp_path, "rnd", False, "walker_stand", seed, 900.0 + seed)
+        write_result(tmp_path, "rnd", False, "walker_run", seed, 300.0 + seed)
+        write_result(tmp_path, "rnd", True, "walker_stand", seed, 910.0 + seed)
+    unfinished = tmp_path / "finetune" / "walker_run" / "rnd_sr" / "pt100000" / "seed0"
+    unfinished.mkdir(parents=True)
+    (unfinished / "config.yaml").write_text(
+        "phase: finetune\nagent:\n  name: rnd\nsr:\n  enabled: true\ntask: walker_run\nseed: 0\n"
+    )
+    (unfinished / "train.csv").write_text("frame,episode_reward\n1000,3.0\n")
+    broken = tmp_path / "broken" / "result.json"
+    broken.parent.mkdir()
+    broken.write_text('{"agent": "rnd", "sr": fal')
+    odd = write_result(tmp_path / "odd", "rnd", False, "walker_stand", 5, 1.0) / "result.json"
+    odd.write_text(odd.read_text().replace('"walker_stand"', '"walker_fly"'))
+    original = tmp_path / "finetune/walker_stand/rnd/pt100000/seed1/result.json"
+    twin = tmp_path / "zz_copy" / "result.json"  # the first in path order is kept
+    twin.parent.mkdir()
+    twin.write_text(original.read_text())
+    pretrain = tmp_path / "pretrain" / "walker" / "rnd" / "seed0"
+    pretrain.mkdir(parents=True)
+    (pretrain / "config.yaml").write_text("phase: pretrain\n")
+    (pretrain / "summary.json").write_text("{}")
+
+    out = run_report(capsys, str(tmp_path))
+    expected = [
+        f"[unfinished] {unfinished}: config.yaml, train.csv but no result.json "
+        "(phase=finetune agent=rnd sr=on task=walker_run seed=0)",
+        f"[unparseable] {broken}: not valid JSON",
+        f"[unparseable] {odd}: unknown task 'walker_fly'",
+        f"[duplicate] {twin}: same method, task and seed as {original}; left out",
+        "[missing] RND+SR: no results on walker_run",
+    ]
+    md = (tmp_path / "report" / "report.md").read_text()
+    page = (tmp_path / "report" / "report.html").read_text()
+    section = md.split("## Missing or partial", 1)[1].split("## Aggregates", 1)[0]
+    for line in expected:
+        assert line in out
+        assert line in section
+        assert line.replace("'", "&#x27;") in page
+    assert "Skipped 1 pretraining run(s)" in out
+    assert "Missing or partial (5):" in out
+    # the duplicate is not averaged in: seed 1 counts once
+    rows = {(r["method"], r["task"]): r for r in read_csv(tmp_path / "report" / "scores.csv")}
+    assert rows[("RND", "walker_stand")]["n"] == "2"
+
+
+@pytest.mark.parametrize(
+    ("make", "bad"),
+    [
+        (lambda root: [str(root / "nope")], "nope' does not exist"),
+        (lambda root: [str(root)], "no usable result.json under"),
+        (lambda root: [str(root), str(root / "missing_too")], "missing_too' does not exist"),
+    ],
+)
+def test_bad_input_gives_a_one_line_error(tmp_path: Path, capsys, make, bad):
+    with pytest.raises(SystemExit) as exc:
+        main(make(tmp_path))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("selfref: error:") and bad in err
+
+
+def test_only_unparseable_results_is_an_error(tmp_path: Path, capsys):
+    (tmp_path / "result.json").write_text("[1, 2]")
+    with pytest.raises(SystemExit):
+        main([str(tmp_path)])
+    err = capsys.readouterr().err
+    assert f"no usable result.json under '{tmp_path}' (1 unparseable)" in err
+
+
+def test_refuses_to_overwrite_a_directory_it_did_not_write(tmp_path: Path, capsys):
+    write_result(tmp_path / "runs", "rnd", False, "walker_stand", 0, 900.0)
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "runs"), "--out", str(precious)])
+    err = capsys.readouterr().err
+    assert "precious' exists and is not a selfref report directory" in err
+    assert (precious / "notes.txt").read_text() == "keep me"
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "runs"), "--reps", "0"])
+    assert "--reps must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_rerun_is_deterministic_and_ignores_its_own_output(tmp_path: Path, capsys):
+    runs = write_dataset(tmp_path / "runs")
+    first = run_report(capsys, str(runs))
+    assert f"report: {runs / 'report' / 'report.html'}" in first
+    snapshot = {p.name: p.read_bytes() for p in (runs / "report").iterdir()}
+    second = run_report(capsys, str(runs))  # the default --out is now a report: replaced
+    assert second == first
+    assert {p.name: p.read_bytes() for p in (runs / "report").iterdir()} == snapshot
+    run_report(capsys, str(runs), "--out", str(tmp_path / "elsewhere"))
+    assert {p.name: p.read_bytes() for p in (tmp_path / "elsewhere").iterdir()} == snapshot
+
+
+def test_pretraining_budgets_label_rows_when_they_differ(tmp_path: Path, capsys):
+    for frames in (100_000, 2_000_000):
+        for seed in range(2):
+            write_result(tmp_path, "cic", True, "walker_walk", seed, 800.0 + seed, frames=frames)
+    write_result(tmp_path, "ddpg", False, "walker_walk", 0, 500.0, frames=0)
+    write_result(tmp_path, "ddpg", False, "walker_walk", 1, 520.0, frames=0)
+    out = run_report(capsys, str(tmp_path))
+    assert "Pretraining budgets differ (100k, 2M)" in out
+    methods = [r["method"] for r in read_csv(tmp_path / "report" / "scores.csv")]
+    assert methods == ["DDPG", "CIC+SR @100k", "CIC+SR @2M"]  # from scratch: no budget
+
+
+def test_sr_modes_are_separate_groups(tmp_path: Path, capsys):
+    for seed in range(2):
+        write_result(tmp_path, "apt", True, "jaco_reach_top_right", seed, 100.0 + seed)
+        write_result(tmp_path / "nn", "apt", True, "jaco_reach_top_right", seed, 50.0, mode="nn")
+    run_report(capsys, str(tmp_path))
+    rows = {r["method"]: r for r in read_csv(tmp_path / "report" / "scores.csv")}
+    assert set(rows) == {"APT+SR", "APT+SR-nn"}
+    assert float(rows["APT+SR-nn"]["normalised_mean"]) == pytest.approx(50.0 / 223)
+
+
+def _edit_result(run: Path, **fields) -> None:
+    path = run / "result.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **fields}))
+
+
+def test_ablations_recorded_in_the_run_name_are_separate_groups(tmp_path: Path, capsys):
+    for seed in range(2):
+        run = write_result(tmp_path / "k5", "rnd", True, "walker_run", seed, 400.0)
+        _edit_result(run, run_name="rnd_sr-k5")
+        run = write_result(tmp_path / "nnD3", "rnd", True, "walker_run", seed, 300.0, mode="nn")
+        _edit_result(run, run_name="rnd_sr-nn-D3")
+        run = write_result(tmp_path / "big", "rnd", False, "walker_run", seed, 200.0)
+        _edit_result(run, run_name="rnd", hidden_dim=1024)
+        write_result(tmp_path / "plain", "rnd", True, "walker_run", seed, 500.0)
+    out = run_report(capsys, str(tmp_path))
+    assert "duplicate" not in out
+    rows = {r["method"]: r for r in read_csv(tmp_path / "report" / "scores.csv")}
+    assert set(rows) == {"RND (hidden1024)", "RND+SR", "RND+SR (k5)", "RND+SR-nn (D3)"}
+    assert float(rows["RND+SR (k5)"]["normalised_mean"]) == pytest.approx(400.0 / 796)
+
+
+def test_forgetting_measures_are_tabled_with_standard_errors(tmp_path: Path, capsys):
+    kls, norms = [0.4, 0.6, 0.8], [0.5, 0.7, 0.6]
+    for seed, (kl, norm) in enumerate(zip(kls, norms, strict=True)):
+        run = write_result(tmp_path, "rnd", True, "quadruped_walk", seed, 600.0)
+        _edit_result(run, forgetting={"kl_mean": kl, "intr_return_norm": norm})
+        write_result(tmp_path, "rnd", False, "quadruped_walk", seed, 500.0)  # measured nothing
+    run_report(capsys, str(tmp_path))
+    rows = read_csv(tmp_path / "report" / "forgetting.csv")
+    assert [r["method"] for r in rows] == ["RND+SR"]
+    # mean ± sample std / √3, by hand: KL 0.6 ± 0.2/√3 = 0.1155; norm 0.6 ± 0.1/√3 = 0.0577
+    assert rows[0]["KL from pretrained"] == "0.6 ± 0.12"
+    assert rows[0]["norm. intrinsic return"] == "0.6 ± 0.058"
+    assert rows[0]["seeds"] == "3"
+    assert "Policy change during finetuning" in (tmp_path / "report" / "report.html").read_text()
+
+
+def test_bootstrap_leaves_the_global_numpy_rng_alone(tmp_path: Path):
+    write_dataset(tmp_path)
+    np.random.seed(123)
+    expected = np.random.random(3)
+    np.random.seed(123)
+    build_report([tmp_path], reps=20, seed=SEED)
+    np.testing.assert_array_equal(np.random.random(3), expected)
