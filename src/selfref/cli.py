@@ -46,6 +46,7 @@ commands:
   pretrain   reward-free pretraining  selfref pretrain agent=rnd domain=walker seed=0
   finetune   finetune on a task     selfref finetune agent=rnd task=walker_run snapshot_ts=100000
   demo       tiny pretrain -> finetune on point_mass_maze (a few minutes on a laptop CPU)
+  sweep      a grid of runs, local or on Slurm (docs/sweeps.md)   selfref sweep main --dry-run
   report     IQM, optimality gap, profiles, tables, report.html   selfref report runs/
   bandit     the paper's multi-armed bandit experiment   selfref bandit --out results/bandit
 
@@ -148,6 +149,12 @@ def bandit_main(argv: Sequence[str]) -> None:
     bandit(argv)
 
 
+def sweep_main(argv: Sequence[str]) -> None:
+    from selfref.sweep import main as sweep  # lazy: selfref.sweep imports this module
+
+    sweep(argv)
+
+
 def report_main(argv: Sequence[str]) -> None:
     from selfref.report import main as report
 
@@ -158,6 +165,7 @@ COMMANDS: dict[str, Callable[[], None]] = {"pretrain": pretrain_app, "finetune":
 #: Commands with their own argparse options (imported only when used).
 TOOLS: dict[str, Callable[[Sequence[str]], None]] = {
     "demo": demo_main,
+    "sweep": sweep_main,
     "report": report_main,
     "bandit": bandit_main,
 }

@@ -164,7 +164,8 @@ class Workspace:
         self.snapshot: dict[str, Any] | None = None
         self.snapshot_file: Path | None = None
         self.pretrain_frames = 0
-        if not self.pretrain and self.agent_name != "ddpg":
+        finished = self.done_file.exists()  # run() leaves it as it is: no snapshot needed
+        if not self.pretrain and self.agent_name != "ddpg" and not finished:
             self.snapshot_file = Path(
                 cfg.snapshot
                 if cfg.get("snapshot")
@@ -181,7 +182,7 @@ class Workspace:
             )
             self.pretrain_frames = int(self.snapshot["frames"])
         self.forgetting = bool(cfg.get("forgetting", False))
-        if self.forgetting and self.snapshot is None:
+        if self.forgetting and self.agent_name == "ddpg":
             raise ConfigError(
                 "forgetting=true measures the change from a pretrained policy; "
                 f"agent={self.agent_name} finetunes from scratch (choose a URL method)"
