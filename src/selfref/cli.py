@@ -48,6 +48,7 @@ commands:
   demo       tiny pretrain -> finetune on point_mass_maze (a few minutes on a laptop CPU)
   sweep      a grid of runs, local or on Slurm (docs/sweeps.md)   selfref sweep main --dry-run
   report     IQM, optimality gap, profiles, tables, report.html   selfref report runs/
+  maze       point_mass_maze figures, APT vs APT + SR   selfref maze --frames 100000 --seeds 3
   bandit     the paper's multi-armed bandit experiment   selfref bandit --out results/bandit
 
 Hydra options work as usual: --help, --cfg job, -m (multirun), hydra.run.dir=...
@@ -155,6 +156,12 @@ def sweep_main(argv: Sequence[str]) -> None:
     sweep(argv)
 
 
+def maze_main(argv: Sequence[str]) -> None:
+    from selfref.maze import main as maze
+
+    maze(argv)
+
+
 def report_main(argv: Sequence[str]) -> None:
     from selfref.report import main as report
 
@@ -167,6 +174,7 @@ TOOLS: dict[str, Callable[[Sequence[str]], None]] = {
     "demo": demo_main,
     "sweep": sweep_main,
     "report": report_main,
+    "maze": maze_main,
     "bandit": bandit_main,
 }
 

@@ -192,6 +192,24 @@ class Workspace:
             f"{self.run_name} s{cfg.seed}]"
         )
 
+    @classmethod
+    def restore(cls, run_dir: str | Path) -> Workspace:
+        """A run as its checkpoint left it (agent, SR memory, replay, counters), built by the
+        code that trained it from its own config.yaml: for analyses of finished runs kept with
+        `keep_checkpoint=true` (`selfref maze`, `selfref distill`)."""
+        run_dir = Path(run_dir)
+        ckpt = run_dir / CHECKPOINT_NAME
+        if not ckpt.is_file():
+            raise ConfigError(
+                f"{run_dir} has no {CHECKPOINT_NAME}; rerun it with keep_checkpoint=true"
+            )
+        cfg = OmegaConf.load(run_dir / "config.yaml")
+        assert isinstance(cfg, DictConfig)
+        ws = cls(cfg, run_dir)
+        ws._build()
+        ws.load_checkpoint(ckpt)
+        return ws
+
     # ------------------------------------------------------------------------------- set-up
     def _build(self) -> None:
         cfg = self.cfg

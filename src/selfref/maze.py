@@ -1,0 +1,823 @@
+"""`selfref maze`: the paper's point_mass_maze figures — visitation, coverage, the query module.
+
+<agent> (APT by default) is pretrained reward-free on point_mass_maze with and without
+Self-Reference for several seeds; every run keeps its final checkpoint, whose replay holds every
+visited state in insertion order (a prefix of it is what the run had visited after f frames, so
+one run gives all of its budget's quarters). From those states: visitation joint plots, and the
+coverage and visitation entropy of a grid over the arena per quarter and seed. The first seed's
+SR run is then finetuned on a maze task, and the query module of both the pretrained and the
+finetuned agent is drawn along an evaluation episode: the state, its query, and the k
+trajectories the query retrieves.
+
+    selfref maze --frames 100000 --seeds 3 torch_threads=1
+
+Runs go through the real `selfref pretrain|finetune` CLI (a subprocess each, one at a time) and
+are reused when finished. docs/maze.md explains the figures and the choices behind them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+import torch
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.patches import Circle, Rectangle
+from omegaconf import DictConfig, OmegaConf
+
+from selfref.errors import ConfigError
+
+if TYPE_CHECKING:
+    from selfref.train.workspace import Workspace
+
+# --------------------------------------------------------------------------------- geometry
+#: Half-width of the square arena (assets/point_mass_maze.xml: a ±0.3 floor and walls).
+ARENA = 0.3
+#: The point mass's radius: its centre stays this far from every wall.
+BALL_RADIUS = 0.01
+#: Half-sizes (x, y) of the cross's two bars, both centred on the origin.
+BARS: tuple[tuple[float, float], ...] = ((0.18, 0.02), (0.02, 0.18))
+#: Cells per side of the coverage grid (20 × 20 cells of 0.03 over the arena).
+GRID = 20
+#: Default maze task for the finetuning half of the query figure.
+TASK = "point_mass_maze_reach_top_left"
+DOMAIN = "point_mass_maze"
+#: Run settings this command sets itself; the rest of `key=value` passes through.
+OWN_KEYS = {
+    "agent": "--agent",
+    "domain": "(always point_mass_maze)",
+    "task": "--task",
+    "sr": "(both: sr=off and sr=on)",
+    "seed": "--seeds",
+    "num_train_frames": "--frames / --finetune-frames",
+    "root_dir": "--root",
+    "keep_checkpoint": "(always true)",
+    "snapshots": "(the budget's quarters)",
+    "snapshot_ts": "(the pretraining budget)",
+    "snapshot": "(the pretraining run's snapshot)",
+}
+_EPS = 1e-9  # cell edges are sums of 0.03s: compare with a tolerance
+
+
+def cell_index(xy: np.ndarray, grid: int = GRID) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of the grid cell holding each position; row 0 is the bottom (y = −0.3).
+    Positions on or past the border (contact softness) fall in the border cells."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    ij = np.floor((xy + ARENA) / (2 * ARENA) * grid).astype(np.int64)
+    ij = np.clip(ij, 0, grid - 1)
+    return ij[:, 1], ij[:, 0]
+
+
+def wall_cells(grid: int = GRID) -> np.ndarray:
+    """(grid, grid) boolean map, [row, column]: the cells the ball's centre can never enter.
+
+    A cell is unreachable when it lies wholly inside a bar grown by the ball's radius (the set
+    of centres a bar excludes); cells the wall only partly covers stay reachable, as do the
+    border cells beyond the joint limits (±0.29). On the 20 × 20 grid: 44 cells."""
+    edges = np.linspace(-ARENA, ARENA, grid + 1)
+    lo, hi = edges[:-1], edges[1:]
+    blocked = np.zeros((grid, grid), bool)
+    for hx, hy in BARS:
+        ax, ay = hx + BALL_RADIUS + _EPS, hy + BALL_RADIUS + _EPS
+        cols = (lo >= -ax) & (hi <= ax)
+        rows = (lo >= -ay) & (hi <= ay)
+        blocked |= rows[:, None] & cols[None, :]
+    return blocked
+
+
+def assign_cells(xy: np.ndarray, grid: int = GRID) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of the reachable cell each state counts for: its own cell, or, for a
+    state in a wall cell, the nearest reachable one. MuJoCo's soft contacts let a ball pressed
+    against a bar sink ≈2 mm into the band its radius excludes, which on this grid is a wall
+    cell; such states are visits of the room beside the bar, not lost states."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    rows, cols = cell_index(xy, grid)
+    blocked = wall_cells(grid)
+    inside = np.flatnonzero(blocked[rows, cols])
+    if len(inside):
+        free_r, free_c = np.nonzero(~blocked)
+        size = 2 * ARENA / grid
+        lo_x, lo_y = -ARENA + free_c * size, -ARENA + free_r * size
+        p = xy[inside]
+        # Distance from each state to each reachable cell's rectangle.
+        dx = np.maximum(np.maximum(lo_x - p[:, :1], p[:, :1] - (lo_x + size)), 0.0)
+        dy = np.maximum(np.maximum(lo_y - p[:, 1:], p[:, 1:] - (lo_y + size)), 0.0)
+        nearest = np.argmin(np.hypot(dx, dy), axis=1)
+        rows, cols = rows.copy(), cols.copy()
+        rows[inside], cols[inside] = free_r[nearest], free_c[nearest]
+    return rows, cols
+
+
+def visit_counts(xy: np.ndarray, grid: int = GRID) -> np.ndarray:
+    """(grid, grid) number of states per cell, [row, column] (wall cells stay 0)."""
+    rows, cols = assign_cells(xy, grid)
+    counts = np.zeros((grid, grid), np.int64)
+    np.add.at(counts, (rows, cols), 1)
+    return counts
+
+
+def coverage(xy: np.ndarray, grid: int = GRID) -> float:
+    """Fraction of the reachable cells holding at least one state."""
+    reachable = ~wall_cells(grid)
+    return float((visit_counts(xy, grid)[reachable] > 0).sum() / reachable.sum())
+
+
+def visitation_entropy(xy: np.ndarray, grid: int = GRID) -> float:
+    """Shannon entropy (nats) of the states' distribution over reachable cells, divided by
+    log(#reachable cells): 1 for uniform visitation, 0 for one cell, comparable across grids."""
+    reachable = ~wall_cells(grid)
+    counts = visit_counts(xy, grid)[reachable].astype(np.float64)
+    total = counts.sum()
+    if total == 0:
+        return 0.0
+    p = counts[counts > 0] / total
+    return float(-(p * np.log(p)).sum() / np.log(reachable.sum()))
+
+
+def quarters(frames: int) -> list[int]:
+    """The budget's quarters: the frames the figures look at (25k, 50k, 75k, 100k of 100k)."""
+    return [frames * i // 4 for i in range(1, 5)]
+
+
+# ----------------------------------------------------------------------------------- replay
+def rows_at_frame(episode: np.ndarray, num_episodes: int, action_repeat: int, frames: int) -> int:
+    """How many replay rows the run had written after its first `frames` frames.
+
+    An episode of T steps writes T transition rows and then its final state's row, so rows are
+    not frames. After n = frames // action_repeat steps the replay holds the transitions taken
+    at steps 0..n−1 and the final states of the episodes that ended by step n (the next
+    episode's first state is written with its first transition). Rows are in insertion order
+    (the replay must not have wrapped), so the answer is a prefix.
+    `episode`: the replay's per-row episode ids; `num_episodes`: the episodes it closed."""
+    episode = np.asarray(episode)
+    if len(episode) == 0:
+        return 0
+    steps = frames // action_repeat
+    last_of_episode = np.append(episode[1:] != episode[:-1], True)
+    final = last_of_episode & (episode < num_episodes)  # the open episode has no final row
+    before: np.ndarray = np.cumsum(~final) - (~final)  # transitions written before each row
+    inside = np.where(final, before <= steps, before < steps)
+    return int(inside.sum())
+
+
+@dataclass
+class VisitedStates:
+    """A finished pretraining run's replay, as far as visitation needs it."""
+
+    obs: np.ndarray  # (rows, obs_dim), in insertion order
+    episode: np.ndarray  # (rows,)
+    num_episodes: int
+    action_repeat: int
+    frames: int  # the run's final frame
+
+    def positions(self, frames: int) -> np.ndarray:
+        """(n, 2) positions visited in the first `frames` frames."""
+        if frames > self.frames:
+            raise ConfigError(f"the run has {self.frames} frames, not {frames}")
+        n = rows_at_frame(self.episode, self.num_episodes, self.action_repeat, frames)
+        return self.obs[:n, :2]
+
+
+def load_visited(run_dir: Path) -> VisitedStates:
+    """The visited states of a finished run from its kept final checkpoint."""
+    from selfref.train.workspace import CHECKPOINT_NAME
+
+    path = run_dir / CHECKPOINT_NAME
+    if not path.is_file():
+        raise ConfigError(
+            f"{run_dir} has no {CHECKPOINT_NAME} (it ran with keep_checkpoint=false); "
+            "delete the run directory so that `selfref maze` reruns it"
+        )
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)  # ours: holds RNG states
+    replay, cfg = ckpt["replay"], ckpt["config"]
+    arrays = replay["arrays"]
+    written = int(replay["num_transitions"]) + int(replay["num_episodes"])
+    if int(replay["size"]) != written or int(replay["cursor"]) != written:
+        raise ConfigError(
+            f"the replay of {run_dir} wrapped (capacity {cfg['replay']['capacity']} < "
+            f"{written} rows written): the earliest states are lost; rerun with a larger "
+            "replay.capacity"
+        )
+    action_repeat = int(cfg["action_repeat"])
+    return VisitedStates(
+        obs=arrays["obs"].numpy(),
+        episode=arrays["episode"].numpy(),
+        num_episodes=int(replay["num_episodes"]),
+        action_repeat=action_repeat,
+        frames=int(ckpt["counters"]["global_step"]) * action_repeat,
+    )
+
+
+def coverage_table(
+    visited: dict[tuple[str, int], VisitedStates], frames: Sequence[int], grid: int = GRID
+) -> pd.DataFrame:
+    """One row per (method, seed, frames): coverage, normalised entropy, visited cells, states."""
+    rows = []
+    for (method, seed), run in visited.items():
+        for f in frames:
+            xy = run.positions(f)
+            rows.append(
+                {
+                    "method": method,
+                    "seed": seed,
+                    "frames": f,
+                    "coverage": coverage(xy, grid),
+                    "entropy": visitation_entropy(xy, grid),
+                    "cells": int((visit_counts(xy, grid)[~wall_cells(grid)] > 0).sum()),
+                    "states": len(xy),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def summarize(table: pd.DataFrame) -> pd.DataFrame:
+    """Mean and standard error over seeds (s.e. 0 with one seed) per method and frames."""
+    groups = table.groupby(["method", "frames"], sort=False)
+    out = groups[["coverage", "entropy"]].mean()
+    n = groups.size()
+    for col in ("coverage", "entropy"):
+        sd = groups[col].std(ddof=1).fillna(0.0)
+        out[f"{col}_se"] = sd / np.sqrt(n)
+    out["seeds"] = n
+    return out.reset_index()
+
+
+# ---------------------------------------------------------------------------------- drawing
+STYLE = {  # the paper's colours: APT green, APT + SR red
+    False: {"color": "tab:green", "cmap": "Greens"},
+    True: {"color": "tab:red", "cmap": "Reds"},
+}
+
+
+def method_label(agent: str, sr: bool) -> str:
+    return f"{agent}+sr" if sr else agent
+
+
+def display_name(method: str) -> str:
+    return method.upper().replace("+SR", " + SR")
+
+
+def draw_walls(ax: Any, color: str = "0.35") -> None:
+    for hx, hy in BARS:
+        ax.add_patch(Rectangle((-hx, -hy), 2 * hx, 2 * hy, color=color, lw=0, zorder=3))
+    ax.add_patch(
+        Rectangle((-ARENA, -ARENA), 2 * ARENA, 2 * ARENA, fill=False, ec="0.2", lw=1, zorder=3)
+    )
+
+
+def _save(fig: Any, stem: Path, pdf: bool = True) -> list[Path]:
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = [stem.with_suffix(".png")] + ([stem.with_suffix(".pdf")] if pdf else [])
+    for path in paths:
+        fig.savefig(path, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    return paths
+
+
+def plot_visitation(
+    positions: dict[str, dict[int, np.ndarray]], stem: Path, bins: int = 60
+) -> list[Path]:
+    """Joint plots: rows = methods, columns = frames; each a 2-D density of (x, y) with the
+    marginal histograms of x (top) and y (right), all as probabilities on shared scales."""
+    methods = list(positions)
+    frames = sorted({f for per in positions.values() for f in per})
+    edges = np.linspace(-ARENA, ARENA, bins + 1)
+    probs: dict[tuple[str, int], np.ndarray] = {}
+    marg_max = 0.0
+    for m in methods:
+        for f in frames:
+            xy = positions[m][f]
+            h, _, _ = np.histogram2d(xy[:, 0], xy[:, 1], bins=[edges, edges])
+            probs[m, f] = h / max(len(xy), 1)
+            for axis in (0, 1):
+                marg_max = max(marg_max, float(probs[m, f].sum(axis=1 - axis).max(initial=0)))
+    nonzero = [p[p > 0] for p in probs.values() if np.any(p > 0)]
+    vmin = min(float(p.min()) for p in nonzero) if nonzero else 1e-6
+    vmax = max(float(p.max()) for p in nonzero) if nonzero else 1.0
+    norm = LogNorm(vmin=vmin, vmax=max(vmax, vmin * 1.01))
+    fig = plt.figure(figsize=(3.3 * len(frames), 3.5 * len(methods)))
+    outer = fig.add_gridspec(len(methods), len(frames), wspace=0.25, hspace=0.3)
+    for r, m in enumerate(methods):
+        style = STYLE["+sr" in m]
+        for c, f in enumerate(frames):
+            inner = outer[r, c].subgridspec(
+                2, 2, width_ratios=(4, 1), height_ratios=(1, 4), wspace=0.04, hspace=0.04
+            )
+            ax = fig.add_subplot(inner[1, 0])
+            top = fig.add_subplot(inner[0, 0], sharex=ax)
+            right = fig.add_subplot(inner[1, 1], sharey=ax)
+            p = probs[m, f]
+            ax.pcolormesh(edges, edges, np.ma.masked_equal(p.T, 0), cmap=style["cmap"], norm=norm)
+            draw_walls(ax)
+            ax.set(xlim=(-ARENA, ARENA), ylim=(-ARENA, ARENA), aspect="equal")
+            ax.tick_params(labelsize=6)
+            width = edges[1] - edges[0]
+            top.bar(edges[:-1], p.sum(axis=1), width=width, align="edge", color=style["color"])
+            right.barh(edges[:-1], p.sum(axis=0), height=width, align="edge", color=style["color"])
+            top.set_ylim(0, marg_max * 1.05)
+            right.set_xlim(0, marg_max * 1.05)
+            top.tick_params(labelbottom=False, labelsize=5)
+            right.tick_params(labelleft=False, labelsize=5)
+            top.set_title(f"{display_name(m)}, {f / 1000:g}k frames", fontsize=8)
+            n = len(positions[m][f])
+            ax.text(-0.29, -0.29, f"{n:,} states", fontsize=6, va="bottom")
+            if c == 0:
+                ax.set_ylabel("y", fontsize=7)
+            if r == len(methods) - 1:
+                ax.set_xlabel("x", fontsize=7)
+    fig.suptitle(
+        "Visitation during reward-free pretraining on point_mass_maze "
+        "(density per bin as a probability; margins: normalised probability)",
+        fontsize=9,
+    )
+    return _save(fig, stem)
+
+
+def plot_coverage(table: pd.DataFrame, stem: Path) -> list[Path]:
+    """Coverage and normalised visitation entropy against frames: each seed, and mean ± s.e."""
+    summary = summarize(table)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    titles = {
+        "coverage": "coverage (fraction of reachable cells visited)",
+        "entropy": "visitation entropy / log(#reachable cells)",
+    }
+    for ax, col in zip(axes, ("coverage", "entropy"), strict=True):
+        for m in table["method"].unique():
+            style = STYLE["+sr" in m]
+            per = table[table["method"] == m]
+            ax.scatter(per["frames"], per[col], s=10, color=style["color"], alpha=0.35, lw=0)
+            s = summary[summary["method"] == m]
+            n = int(s["seeds"].max())
+            ax.errorbar(
+                s["frames"],
+                s[col],
+                yerr=s[f"{col}_se"],
+                color=style["color"],
+                marker="o",
+                ms=4,
+                capsize=3,
+                label=f"{display_name(m)} ({f'mean ± s.e., {n} seeds' if n > 1 else '1 seed'})",
+            )
+        ax.set(xlabel="pretraining frames", title=titles[col], ylim=(0, 1.02))
+        ax.title.set_fontsize(9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return _save(fig, stem)
+
+
+@dataclass
+class QueryTrace:
+    """One evaluation episode of an SR agent: per step its state, query and retrieved states."""
+
+    states: np.ndarray  # (T, obs_dim)
+    queries: np.ndarray  # (T, obs_dim): the query module's mean output
+    references: np.ndarray  # (T, k, D, obs_dim): the k retrieved trajectories, in time order
+    retrievable: np.ndarray  # (n, 2): positions of the memory's retrievable window
+    cosine: np.ndarray  # (T,): mean cosine similarity of the retrieved keys to the query
+    episode_return: float
+    label: str = ""
+    target: tuple[float, float] | None = None  # the finetuning task's target
+    show_return: bool = True  # pretraining ignores the task reward: no return to show
+
+
+def panel_steps(length: int, panels: int) -> list[int]:
+    """Steps spread evenly over an episode (its first and last step included)."""
+    return sorted({round(float(t)) for t in np.linspace(0, length - 1, panels)})
+
+
+def plot_queries(trace: QueryTrace, path: Path, panels: int = 4) -> Path:
+    """An overview of the episode (states and queries shaded by time), then one panel per chosen
+    step: the state (blue), its query (red star; x, y of a 4-d query) and the k retrieved
+    trajectories, each state coloured by its step index 0..D−1, over the retrievable states."""
+    steps = panel_steps(len(trace.states), panels)
+    D = trace.references.shape[2]
+    fig, axes = plt.subplots(1, len(steps) + 1, figsize=(3.1 * (len(steps) + 1) + 0.6, 3.5))
+    lim = max(ARENA + 0.02, float(np.abs(trace.queries[:, :2]).max()) + 0.02)
+    bins = np.linspace(-ARENA, ARENA, 61)
+    h, _, _ = np.histogram2d(trace.retrievable[:, 0], trace.retrievable[:, 1], bins=[bins, bins])
+
+    def base(ax: Any) -> None:
+        ax.pcolormesh(
+            bins,
+            bins,
+            np.ma.masked_equal(h.T, 0),
+            cmap="Blues",
+            alpha=0.45,
+            norm=LogNorm(vmin=1, vmax=max(h.max(), 2)),
+        )
+        draw_walls(ax)
+        if trace.target is not None:
+            ax.add_patch(Circle(trace.target, 0.015, fc="gold", ec="k", lw=0.8, zorder=6))
+        ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xticks=[], yticks=[])
+
+    t = np.arange(len(trace.states))
+    ax = axes[0]
+    base(ax)
+    ax.scatter(*trace.states[:, :2].T, c=t, cmap="Blues", s=4, vmin=-0.3 * len(t), zorder=4)
+    ax.scatter(*trace.queries[:, :2].T, c=t, cmap="Reds", s=4, vmin=-0.3 * len(t), zorder=4)
+    title = "episode: states (blue), queries (red);\nbackground: retrievable states"
+    if trace.show_return:
+        title += f"; return {trace.episode_return:.1f}"
+    ax.set_title(title, fontsize=7)
+    cmap = plt.get_cmap("viridis")
+    step_norm = Normalize(0, max(D - 1, 1))
+    for ax, step in zip(axes[1:], steps, strict=True):
+        base(ax)
+        ax.plot(*trace.states[: step + 1, :2].T, color="tab:blue", lw=0.6, alpha=0.5, zorder=4)
+        for traj in trace.references[step]:
+            ax.plot(*traj[:, :2].T, color="0.3", lw=0.6, zorder=5)
+            ax.scatter(  # step 0 largest, so that states of a slow trajectory stay visible
+                *traj[:, :2].T,
+                c=np.arange(D),
+                cmap=cmap,
+                norm=step_norm,
+                s=np.linspace(30, 8, D),
+                ec="k",
+                lw=0.2,
+                zorder=6,
+            )
+        s, q = trace.states[step, :2], trace.queries[step, :2]
+        ax.plot([s[0], q[0]], [s[1], q[1]], color="tab:red", lw=0.8, ls="--", zorder=7)
+        ax.scatter(*s, s=45, color="tab:blue", ec="k", lw=0.8, zorder=8, label="state")
+        ax.scatter(*q, s=90, marker="*", color="tab:red", ec="k", lw=0.6, zorder=8, label="query")
+        ax.set_title(f"step {step}: key cosine {trace.cosine[step]:.2f}", fontsize=8)
+    axes[1].legend(fontsize=6, loc="lower left")
+    bar = fig.colorbar(
+        ScalarMappable(norm=step_norm, cmap=cmap), ax=axes.tolist(), fraction=0.012, pad=0.01
+    )
+    bar.set_label("step in a retrieved trajectory", fontsize=7)
+    bar.set_ticks(range(D))
+    fig.suptitle(trace.label, fontsize=9)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- the runs
+def compose(config: str, overrides: list[str]) -> DictConfig:
+    """The run's config exactly as `selfref <config>` would build it (same resolvers)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from selfref.cli import CONFIG_PATH
+
+    try:
+        with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
+            return hydra_compose(config_name=config, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(f"bad override for selfref {config}: {exc}".splitlines()[0]) from None
+
+
+#: What makes two runs the same run: a finished directory is reused only if these agree.
+SAME_RUN_KEYS = (
+    "phase",
+    "agent",
+    "domain",
+    "task",
+    "seed",
+    "ddpg",
+    "sr",
+    "replay",
+    "action_repeat",
+    "num_seed_frames",
+    "num_train_frames",
+    "snapshot_ts",
+)
+
+
+def check_extra(extra: Sequence[str]) -> None:
+    for item in extra:
+        key = item.partition("=")[0].lstrip("+~")
+        if "=" not in item or not key:
+            raise ConfigError(f"expected key=value overrides, got {item!r}")
+        if key in OWN_KEYS:
+            raise ConfigError(f"{key}= is set by selfref maze; use {OWN_KEYS[key]} instead")
+
+
+@dataclass
+class Plan:
+    agent: str = "apt"
+    frames: int = 100_000
+    seeds: int = 3
+    finetune_frames: int = 100_000
+    task: str = TASK
+    root: Path = Path("runs/maze")
+    out: Path = Path("results/maze")
+    panels: int = 4
+    extra: list[str] = field(default_factory=list)
+
+    def validate(self) -> None:
+        from selfref import envs
+        from selfref.agents import check_agent
+
+        check_agent(self.agent, pretrain=True)
+        for name, low in (("frames", 4), ("seeds", 1), ("finetune_frames", 1), ("panels", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < low:
+                raise ConfigError(
+                    f"--{name.replace('_', '-')}={value!r} is invalid; valid values: "
+                    f"integers >= {low}"
+                )
+        if envs.domain_of(self.task) != DOMAIN:
+            raise ConfigError(
+                f"--task {self.task} is not a maze task; valid choices: "
+                + ", ".join(envs.TASKS[DOMAIN])
+            )
+        check_extra(self.extra)
+
+    def pretrain_overrides(self, sr: bool, seed: int) -> list[str]:
+        snaps = ",".join(map(str, sorted(set(quarters(self.frames)))))
+        return [
+            f"agent={self.agent}",
+            f"domain={DOMAIN}",
+            f"sr={'on' if sr else 'off'}",
+            f"seed={seed}",
+            f"num_train_frames={self.frames}",
+            f"snapshots=[{snaps}]",
+            "keep_checkpoint=true",
+            f"root_dir={self.root.resolve()}",
+            *self.extra,
+        ]
+
+    def finetune_overrides(self, seed: int) -> list[str]:
+        return [
+            f"agent={self.agent}",
+            f"task={self.task}",
+            "sr=on",
+            f"seed={seed}",
+            f"snapshot_ts={self.frames}",
+            f"num_train_frames={self.finetune_frames}",
+            # Evaluation is not what this figure is about: one short one at the end.
+            "eval_every_frames=0",
+            "num_eval_episodes=1",
+            "keep_checkpoint=true",
+            f"root_dir={self.root.resolve()}",
+            *self.extra,
+        ]
+
+
+def _same_run(run_dir: Path, cfg: DictConfig) -> None:
+    saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    want = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(saved, dict) and isinstance(want, dict)
+    differ = [k for k in SAME_RUN_KEYS if saved.get(k) != want.get(k)]
+    if differ:
+        raise ConfigError(
+            f"{run_dir} holds a finished run with other settings (differs in: "
+            f"{', '.join(differ)}); pass another --root or delete that directory"
+        )
+
+
+def ensure_run(config: str, overrides: list[str], label: str) -> Path:
+    """Run `selfref <config> <overrides>` unless its directory holds the same finished run."""
+    cfg = compose(config, overrides)
+    run_dir = Path(cfg.run_dir)
+    done = run_dir / ("summary.json" if config == "pretrain" else "result.json")
+    if done.is_file():
+        _same_run(run_dir, cfg)
+        print(f"selfref maze: {label}: finished, reused {run_dir}", flush=True)
+        return run_dir
+    print(f"selfref maze: {label} -> {run_dir}", flush=True)
+    cmd = [sys.executable, "-m", "selfref", config, *overrides]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    rc = subprocess.run(cmd, env=env).returncode
+    if rc != 0:
+        raise ConfigError(f"`selfref {' '.join([config, *overrides])}` failed (exit status {rc})")
+    return run_dir
+
+
+# ------------------------------------------------------------------------ the query module
+def restore_workspace(run_dir: Path) -> Workspace:
+    """A run's Workspace as its final checkpoint left it (agent, SR memory, query module),
+    rebuilt by the same code that trained it from the run's own config.yaml."""
+    from selfref.train.workspace import Workspace
+
+    ws = Workspace.restore(run_dir)
+    if ws.agent.method is not None and not ws.pretrain:
+        ws.agent.method.start_finetune(ws.cfg.num_seed_frames // ws.cfg.action_repeat)
+    return ws
+
+
+@torch.no_grad()
+def trace_queries(ws: Workspace, seed: int) -> QueryTrace:
+    """An evaluation episode (mean actions, mean queries, nothing stored) recording each step's
+    query and retrieved trajectories: what `Workspace.evaluate` does, with the query kept."""
+    from selfref import envs
+
+    agent, sr = ws.agent, ws.sr
+    if sr is None or sr.query is None:
+        raise ConfigError(f"{ws.run_dir} has no learned query module (needs sr=on, sr.mode=query)")
+    env = envs.make(ws.task, seed, ws.action_repeat)
+    meta = agent.method.init_meta() if agent.method is not None else {}
+    states, queries, refs, cosine = [], [], [], []
+    total = 0.0
+    time_step = env.reset()
+    while not time_step.last():
+        obs = time_step.observation
+        skill = meta.get("skill")
+        x = obs if skill is None else np.concatenate([obs, skill]).astype(np.float32)
+        query = sr.query.act(x, explore=False, record=False)
+        ids_2d, scores = sr.memory.search(query[None], sr.k)
+        ids = ids_2d[0]
+        cosine.append(float(scores[0][ids >= 0].mean()) if np.any(ids >= 0) else np.nan)
+        action = agent.act(obs, meta, ws.counters.global_step, True, sr_keys=ids)
+        states.append(obs.copy())
+        queries.append(query)
+        refs.append(sr.memory.trajectories(ids).reshape(sr.k, sr.D, -1))
+        time_step = env.step(action)
+        total += time_step.reward
+    memory = sr.memory
+    window = np.arange(memory.oldest_searchable, memory.total) % memory.capacity
+    return QueryTrace(
+        states=np.asarray(states),
+        queries=np.asarray(queries),
+        references=np.asarray(refs),
+        cosine=np.asarray(cosine),
+        retrievable=memory.states[window, :2].copy(),
+        episode_return=total,
+    )
+
+
+# ------------------------------------------------------------------------------------- main
+def run(plan: Plan) -> dict[str, list[Path]]:
+    """Every run, figure and table; returns the written files by figure."""
+    from selfref.envs import point_mass_maze
+    from selfref.train.workspace import Workspace
+
+    plan.validate()
+    # Refuse bad pass-through overrides before the first hour of training, not after it.
+    probe = compose("pretrain", plan.pretrain_overrides(True, 0))
+    Workspace(probe, probe.run_dir)  # checks the config; builds nothing
+    compose("finetune", plan.finetune_overrides(0))
+
+    seeds = list(range(plan.seeds))
+    jobs = [(sr, seed) for seed in seeds for sr in (False, True)]
+    total = len(jobs) + 1
+    visited: dict[tuple[str, int], VisitedStates] = {}
+    runs: dict[tuple[bool, int], Path] = {}
+    for i, (sr, seed) in enumerate(jobs, 1):
+        name = method_label(plan.agent, sr)
+        label = f"[{i}/{total}] pretrain {name} seed {seed} ({plan.frames:,} frames)"
+        runs[sr, seed] = ensure_run("pretrain", plan.pretrain_overrides(sr, seed), label)
+        visited[name, seed] = load_visited(runs[sr, seed])
+    label = f"[{total}/{total}] finetune {method_label(plan.agent, True)} seed {seeds[0]} on "
+    label += f"{plan.task} ({plan.finetune_frames:,} frames)"
+    finetune_dir = ensure_run("finetune", plan.finetune_overrides(seeds[0]), label)
+
+    frames = quarters(plan.frames)
+    out: dict[str, list[Path]] = {}
+    table = coverage_table(visited, frames)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    csv = plan.out / "coverage.csv"
+    table.to_csv(csv, index=False)
+    out["coverage.csv"] = [csv]
+    out["coverage"] = plot_coverage(table, plan.out / "coverage")
+    positions = {
+        method_label(plan.agent, sr): {
+            f: np.concatenate(
+                [visited[method_label(plan.agent, sr), s].positions(f) for s in seeds]
+            )
+            for f in frames
+        }
+        for sr in (False, True)
+    }
+    out["visitation"] = plot_visitation(positions, plan.out / "visitation")
+
+    name = display_name(method_label(plan.agent, True))
+    for phase, run_dir in (("pretrain", runs[True, seeds[0]]), ("finetune", finetune_dir)):
+        ws = restore_workspace(run_dir)
+        trace = trace_queries(ws, seeds[0] + 20_000)
+        where = (
+            f"after {plan.frames:,} reward-free frames"
+            if phase == "pretrain"
+            else f"finetuned {plan.finetune_frames:,} frames on {plan.task}"
+        )
+        trace.label = f"Query module, {phase}: {name} seed {seeds[0]}, {where}"
+        if phase == "finetune":
+            trace.target = point_mass_maze.TARGETS[plan.task[len(DOMAIN) + 1 :]]
+        else:
+            trace.show_return = False
+        out[f"queries_{phase}"] = [
+            plot_queries(trace, plan.out / f"queries_{phase}.png", plan.panels)
+        ]
+
+    summary = summarize(table)
+    print("\nselfref maze: coverage and normalised visitation entropy (mean ± s.e. over seeds)")
+    for row in summary.itertuples():
+        print(
+            f"  {display_name(str(row.method)):>10}  {int(row.frames):>8,} frames  coverage "
+            f"{row.coverage:.3f} ± {row.coverage_se:.3f}  entropy {row.entropy:.3f} ± "
+            f"{row.entropy_se:.3f}"
+        )
+    print("selfref maze: written")
+    for paths in out.values():
+        for path in paths:
+            print(f"  {path}")
+
+    def shown(path: Path) -> str:  # relative to the working directory when inside it
+        try:
+            return str(path.resolve().relative_to(Path.cwd().resolve()))
+        except ValueError:
+            return str(path)
+
+    (plan.out / "maze_runs.json").write_text(
+        json.dumps(
+            {
+                "pretrain": {
+                    f"{method_label(plan.agent, sr)}/seed{s}": shown(p)
+                    for (sr, s), p in runs.items()
+                },
+                "finetune": shown(finetune_dir),
+                "overrides": plan.extra,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    return out
+
+
+def parse_args(argv: Sequence[str]) -> Plan:
+    p = argparse.ArgumentParser(
+        prog="selfref maze",
+        description="point_mass_maze: <agent> vs <agent> + SR reward-free pretraining "
+        "(visitation joint plots, coverage, entropy) and the query module in pretraining and "
+        "finetuning. Extra key=value arguments pass through to every run.",
+    )
+    p.add_argument("--agent", default="apt", help="URL method (default %(default)s)")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=100_000,
+        help="pretraining frames per run (default %(default)s; the figures look at its quarters)",
+    )
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (default %(default)s)")
+    p.add_argument(
+        "--finetune-frames",
+        type=int,
+        default=100_000,
+        help="finetuning frames of the first seed's SR run (default %(default)s)",
+    )
+    p.add_argument("--task", default=TASK, help="finetuning task (default %(default)s)")
+    p.add_argument(
+        "--root",
+        type=Path,
+        default=Path("runs/maze"),
+        help="root_dir of the runs (default %(default)s)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/maze"),
+        help="output directory (default %(default)s)",
+    )
+    p.add_argument(
+        "--panels",
+        type=int,
+        default=4,
+        help="episode steps drawn in each query figure (default %(default)s)",
+    )
+    p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
+    args = p.parse_intermixed_args(list(argv))
+    return Plan(
+        agent=args.agent,
+        frames=args.frames,
+        seeds=args.seeds,
+        finetune_frames=args.finetune_frames,
+        task=args.task,
+        root=args.root,
+        out=args.out,
+        panels=args.panels,
+        extra=list(args.overrides),
+    )
+
+
+def main(argv: Sequence[str]) -> None:
+    plan = parse_args(argv)
+    try:
+        run(plan)
+    except ConfigError as exc:
+        print(f"selfref: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
