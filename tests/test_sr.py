@@ -472,6 +472,28 @@ def _identity_run(identity_coef: float, updates: int = 2) -> tuple[float, float]
     return start, distance()
 
 
+def test_query_act_samples_and_records_the_policys_gaussian():
+    """The act path computes the Gaussian by hand; its recorded log-density must be the one
+    PPO's update recomputes with torch.distributions, and exploring must sample it."""
+    torch.manual_seed(0)
+    module = QueryModule(5, 4, CPU, PPOConfig(num_steps=8))
+    with torch.no_grad():
+        module.policy.log_std.copy_(torch.tensor([-0.5, 0.0, 0.3, 1.0]))
+    x = np.linspace(-1, 1, 5).astype(np.float32)
+    queries = []
+    for _ in range(2000):
+        q = module.act(x, explore=True, record=True)
+        with torch.no_grad():
+            dist = module.policy.dist(torch.as_tensor(x)[None])
+            want = float(dist.log_prob(torch.as_tensor(q)[None]).sum())
+        assert module._pending["logp"] == pytest.approx(want, rel=1e-5, abs=1e-5)
+        queries.append(q)
+    mean, std = dist.mean[0].numpy(), dist.stddev[0].numpy()
+    np.testing.assert_allclose(np.mean(queries, 0), mean, atol=4 * std.max() / np.sqrt(2000))
+    np.testing.assert_allclose(np.std(queries, 0), std, rtol=0.1)
+    np.testing.assert_array_equal(module.act(x, explore=False, record=False), mean)
+
+
 def test_identity_loss_pulls_the_query_towards_the_state():
     start, end = _identity_run(1.0)
     assert start > 1.5  # the initial mean query is ~0, far from the states

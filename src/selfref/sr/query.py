@@ -47,6 +47,9 @@ class PPOConfig:
     hidden_dim: int = 64
 
 
+LOG_2PI = math.log(2 * math.pi)
+
+
 def _layer(in_dim: int, out_dim: int, std: float = math.sqrt(2)) -> nn.Linear:
     layer = nn.Linear(in_dim, out_dim)
     nn.init.orthogonal_(layer.weight, std)
@@ -143,15 +146,22 @@ class QueryModule:
     def act(self, x: np.ndarray, explore: bool, record: bool) -> np.ndarray:
         """A query for input x: sampled when exploring (and kept for the rollout if `record`,
         after `update_if_full`), else the mean."""
+        # The Gaussian by hand: torch.distributions' bookkeeping costs more than the MLP at
+        # one row, and this runs at every env step. `QueryPolicy.dist` is the same density.
         with torch.no_grad():
             xt = torch.as_tensor(x, device=self.device).unsqueeze(0)
-            dist = self.policy.dist(xt)
-            q = dist.sample() if explore else dist.mean
+            mean = self.policy.mean(xt)
+            q = mean
+            if explore:
+                q = mean + self.policy.log_std.exp() * torch.randn_like(mean)
             if record:
+                log_std = self.policy.log_std
+                z2 = float(((q - mean) / log_std.exp()).square().sum())
+                logp = -0.5 * z2 - float(log_std.sum()) - 0.5 * len(log_std) * LOG_2PI
                 self._pending = {
                     "x": x,
                     "query": q[0].cpu().numpy(),
-                    "logp": float(dist.log_prob(q).sum()),
+                    "logp": logp,
                     "value": float(self.policy.value(xt)),
                 }
         return q[0].cpu().numpy()
