@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 from conftest import TINY, run_cli
 
 from selfref.cli import main
+from selfref.errors import ConfigError
 
 TASK = "point_mass_maze_reach_top_left"
 
@@ -109,12 +111,35 @@ def test_multirun_sweeps_into_per_run_directories(tmp_path):
         assert (tmp_path / f"finetune/{TASK}/ddpg/pt0/seed{seed}/result.json").is_file()
 
 
-def test_demo_runs_pretrain_and_both_finetunes(tmp_path, capsys):
+def test_demo_pretrains_and_finetunes_apt_with_and_without_sr_then_reports(tmp_path, capsys):
     from selfref.demo import run_demo
 
-    runs = run_demo([f"root_dir={tmp_path}", *TINY], pretrain_frames=1000, finetune_frames=1000)
-    assert set(runs) == {"rnd", "ddpg"}
-    assert runs["rnd"]["result"]["pretrain_frames"] == 1000
+    tiny_sr = ["sr.window=600", "sr.ppo.num_steps=128", "sr.ppo.update_epochs=1"]
+    tiny_sr += ["sr.ppo.num_minibatches=4", "sr.ref_dim=16", "sr.heads=2"]
+    summary = run_demo(
+        [f"root_dir={tmp_path}", *TINY, *tiny_sr, "action_repeat=2"],
+        pretrain_frames=2000,
+        finetune_frames=1000,
+        reps=50,
+    )
+    assert set(summary["finetune"]) == {"APT", "APT + SR"}
+    results = {k: v["result"] for k, v in summary["finetune"].items()}
+    assert results["APT"]["sr"] is False and results["APT + SR"]["sr"] is True
+    assert all(r["pretrain_frames"] == 2000 for r in results.values())
+    report = Path(summary["report"])
+    assert report.name == "report.html" and report.is_file()
+    assert {"APT", "APT+SR"} <= set((report.parent / "scores.md").read_text().split())
+    for name in ("visitation.png", "coverage.png", "queries_pretrain.png"):
+        assert (tmp_path / "figures" / name).is_file()
+    assert set(summary["coverage"]) == {"APT", "APT + SR"}
+    assert all(0 < c <= 1 for c in summary["coverage"].values())
     out = capsys.readouterr().out
-    assert "selfref demo finished" in out and str(tmp_path) in out
+    assert "selfref demo finished" in out and str(report) in out
     assert (tmp_path / "demo_summary.json").is_file()
+
+
+def test_demo_refuses_overrides_of_what_it_sets(tmp_path):
+    from selfref.demo import run_demo
+
+    with pytest.raises(ConfigError, match="the demo sets sr itself"):
+        run_demo([f"root_dir={tmp_path}", "sr=on"])

@@ -1,9 +1,11 @@
 """`selfref demo`: the main job on its small embedded default.
 
-RND pretrains briefly on point_mass_maze, then finetunes from its snapshot on
-point_mass_maze_reach_top_left, and DDPG finetunes from scratch on the same task for comparison.
-It uses the same configs and loop as `selfref pretrain/finetune`; only the frame budgets are small.
-Extra `key=value` arguments override both phases (e.g. `root_dir=/tmp/demo seed=1`).
+On point_mass_maze, APT and APT + Self-Reference pretrain briefly (reward-free), each finetunes
+from its snapshot on point_mass_maze_reach_top_left, and the demo ends with what a paper's
+figures are made of: `selfref report` over the two finetunes and the maze figures of
+`selfref maze` (visitation, coverage, the query module at work). It uses the same configs and
+loop as `selfref pretrain/finetune`; only the frame budgets are small. Extra `key=value`
+arguments override every run (e.g. `root_dir=/tmp/demo seed=1`).
 """
 
 from __future__ import annotations
@@ -16,15 +18,21 @@ from typing import Any
 from hydra import compose, initialize_config_dir
 
 from selfref.cli import CONFIG_PATH
+from selfref.errors import ConfigError
 from selfref.train.workspace import Workspace
 
 PRETRAIN_FRAMES = 10_000
 FINETUNE_FRAMES = 10_000
+AGENT = "apt"
+DOMAIN = "point_mass_maze"
+TASK = "point_mass_maze_reach_top_left"
 DEMO_OVERRIDES = [
     "root_dir=runs/demo",
     "num_seed_frames=2000",
     "checkpoint_every_frames=0",
 ]
+#: Keys the demo sets per run: an override of them would make the runs alike.
+OWN_KEYS = ("agent", "sr", "domain", "task", "snapshot_ts", "snapshots", "num_train_frames")
 
 
 def _workspace(config: str, overrides: list[str]) -> Workspace:
@@ -33,52 +41,127 @@ def _workspace(config: str, overrides: list[str]) -> Workspace:
     return Workspace(cfg, cfg.run_dir)
 
 
+def _label(sr: bool) -> str:
+    return f"{AGENT.upper()}{' + SR' if sr else ''}"
+
+
 def run_demo(
     extra: list[str],
     pretrain_frames: int = PRETRAIN_FRAMES,
     finetune_frames: int = FINETUNE_FRAMES,
-) -> dict[str, dict[str, Any]]:
-    """Run the demo; `extra` overrides apply to every phase (tests pass tiny networks)."""
+    reps: int = 2000,
+) -> dict[str, Any]:
+    """Run the demo; `extra` overrides apply to every run (tests pass tiny networks)."""
+    for item in extra:
+        key = item.partition("=")[0].lstrip("+")
+        if key in OWN_KEYS:
+            raise ConfigError(
+                f"the demo sets {key} itself (it runs {AGENT} with sr=off and sr=on); "
+                "valid overrides: any other key, e.g. root_dir=..., seed=..., sr.k=..."
+            )
     start = time.perf_counter()
     common = [*DEMO_OVERRIDES, *extra]
-    task = "point_mass_maze_reach_top_left"
-    pretrain = _workspace(
-        "pretrain",
-        [
-            "agent=rnd",
-            "domain=point_mass_maze",
-            f"num_train_frames={pretrain_frames}",
-            f"snapshots=[{pretrain_frames}]",
-            *common,
-        ],
-    )
-    print(f"selfref demo: 1/3 pretraining RND on point_mass_maze ({pretrain_frames:,} frames)")
-    pretrain.run()
-    finetune_common = [
-        f"task={task}",
-        f"num_train_frames={finetune_frames}",
-        f"eval_every_frames={finetune_frames // 2}",
-        "num_eval_episodes=5",
-        *common,
-    ]
-    runs: dict[str, dict[str, Any]] = {}
-    print(f"selfref demo: 2/3 finetuning RND on {task} ({finetune_frames:,} frames)")
-    rnd = _workspace("finetune", ["agent=rnd", f"snapshot_ts={pretrain_frames}", *finetune_common])
-    runs["rnd"] = {"result": rnd.run(), "run_dir": str(rnd.run_dir)}
-    print(f"selfref demo: 3/3 DDPG from scratch on {task} ({finetune_frames:,} frames)")
-    ddpg = _workspace("finetune", ["agent=ddpg", *finetune_common])
-    runs["ddpg"] = {"result": ddpg.run(), "run_dir": str(ddpg.run_dir)}
+    steps = 5
+    pretrained: dict[bool, Workspace] = {}
+    for i, sr in enumerate((False, True), 1):
+        print(
+            f"selfref demo: {i}/{steps} pretraining {_label(sr)} on {DOMAIN} "
+            f"({pretrain_frames:,} reward-free frames)",
+            flush=True,
+        )
+        ws = _workspace(
+            "pretrain",
+            [
+                f"agent={AGENT}",
+                f"domain={DOMAIN}",
+                f"sr={'on' if sr else 'off'}",
+                f"num_train_frames={pretrain_frames}",
+                f"snapshots=[{pretrain_frames}]",
+                "keep_checkpoint=true",  # its replay holds the visited states for the figures
+                *common,
+            ],
+        )
+        ws.run()
+        pretrained[sr] = ws
+    finetuned: dict[bool, dict[str, Any]] = {}
+    for i, sr in enumerate((False, True), 3):
+        print(
+            f"selfref demo: {i}/{steps} finetuning {_label(sr)} on {TASK} "
+            f"({finetune_frames:,} frames)",
+            flush=True,
+        )
+        ws = _workspace(
+            "finetune",
+            [
+                f"agent={AGENT}",
+                f"task={TASK}",
+                f"sr={'on' if sr else 'off'}",
+                f"snapshot_ts={pretrain_frames}",
+                f"num_train_frames={finetune_frames}",
+                f"eval_every_frames={max(finetune_frames // 2, 1)}",
+                "num_eval_episodes=5",
+                *common,
+            ],
+        )
+        finetuned[sr] = {"result": ws.run(), "run_dir": str(ws.run_dir)}
+
+    print(f"selfref demo: {steps}/{steps} report and maze figures", flush=True)
+    root = Path(pretrained[True].cfg.root_dir)
+    figures = _figures(pretrained, root / "figures")
+    report = _report(root, reps)
 
     minutes = (time.perf_counter() - start) / 60
     print(f"\nselfref demo finished in {minutes:.1f} min")
-    print(f"  pretraining run:  {pretrain.run_dir}  (snapshots/, train.csv, tb/)")
-    for name, run in runs.items():
+    for sr, ws in pretrained.items():
+        print(f"  pretraining {_label(sr):9s}  {ws.run_dir}")
+    for sr, run in finetuned.items():
         score = run["result"]["score"] if run["result"] else float("nan")
-        print(
-            f"  finetune {name:5s}:  {run['run_dir']}  score {score:.1f}  (result.json, eval.csv)"
-        )
-    summary = Path(pretrain.cfg.root_dir) / "demo_summary.json"
-    summary.write_text(json.dumps(runs, indent=2) + "\n")
-    print(f"  summary:          {summary}")
-    print(f"  TensorBoard:      tensorboard --logdir {pretrain.cfg.root_dir}")
-    return runs
+        print(f"  finetune    {_label(sr):9s}  {run['run_dir']}  score {score:.1f}")
+    for name, value in figures["coverage"].items():
+        print(f"  coverage    {name:9s}  {value:.0%} of the maze's cells after pretraining")
+    print(f"  report:     {report}")
+    print(f"  figures:    {', '.join(str(p) for p in figures['files'])}")
+    print(f"  TensorBoard: tensorboard --logdir {root}")
+    summary = {
+        "pretrain": {_label(sr): str(ws.run_dir) for sr, ws in pretrained.items()},
+        "finetune": {_label(sr): run for sr, run in finetuned.items()},
+        "coverage": figures["coverage"],
+        "report": str(report),
+        "figures": [str(p) for p in figures["files"]],
+    }
+    path = root / "demo_summary.json"
+    path.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"  summary:    {path}")
+    return summary
+
+
+def _figures(pretrained: dict[bool, Workspace], out: Path) -> dict[str, Any]:
+    """`selfref maze`'s figures for the two pretraining runs (one seed)."""
+    from selfref import maze
+
+    visited = {
+        maze.method_label(AGENT, sr): maze.load_visited(ws.run_dir) for sr, ws in pretrained.items()
+    }
+    frames = maze.quarters(next(iter(visited.values())).frames)
+    table = maze.coverage_table({(name, 0): run for name, run in visited.items()}, frames)
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "coverage.csv", index=False)
+    files = [out / "coverage.csv", *maze.plot_coverage(table, out / "coverage")]
+    positions = {name: {f: run.positions(f) for f in frames} for name, run in visited.items()}
+    files += maze.plot_visitation(positions, out / "visitation")
+    ws = maze.restore_workspace(pretrained[True].run_dir)
+    trace = maze.trace_queries(ws, int(ws.cfg.seed) + 20_000)
+    trace.label = f"Query module after {ws.global_frame:,} reward-free frames ({_label(True)})"
+    trace.show_return = False
+    files.append(maze.plot_queries(trace, out / "queries_pretrain.png"))
+    last = table[table.frames == max(frames)]
+    coverage = {maze.display_name(r.method): float(r.coverage) for r in last.itertuples()}
+    return {"coverage": coverage, "files": files}
+
+
+def _report(root: Path, reps: int) -> Path:
+    from selfref import report
+
+    out = root / "report"
+    built = report.build_report([root / "finetune"], reps=reps, seed=0, exclude=out)
+    return report.write_report(built, out)
