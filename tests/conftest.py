@@ -32,6 +32,20 @@ TINY = [
 ]
 
 
+#: Tiny Self-Reference (with `sr=on`): at action_repeat=2 episodes are 500 steps, so a 600-state
+#: window evicts in the second episode and a 128-step rollout fills mid-episode. Fewer PPO
+#: epochs/minibatches than CleanRL's keep the PPO updates from dominating the runtime.
+TINY_SR = [
+    "sr.window=600",
+    "sr.ppo.num_steps=128",
+    "sr.ppo.update_epochs=2",
+    "sr.ppo.num_minibatches=4",
+    "sr.ref_dim=16",
+    "sr.heads=2",
+    "action_repeat=2",
+]
+
+
 def compose_cfg(config: str, overrides: list[str]):
     with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
         return compose(config_name=config, overrides=overrides)

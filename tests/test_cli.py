@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import TINY, run_cli
+from conftest import TINY, TINY_SR, run_cli
 
 from selfref.cli import main
 from selfref.errors import ConfigError
@@ -114,10 +114,8 @@ def test_multirun_sweeps_into_per_run_directories(tmp_path):
 def test_demo_pretrains_and_finetunes_apt_with_and_without_sr_then_reports(tmp_path, capsys):
     from selfref.demo import run_demo
 
-    tiny_sr = ["sr.window=600", "sr.ppo.num_steps=128", "sr.ppo.update_epochs=1"]
-    tiny_sr += ["sr.ppo.num_minibatches=4", "sr.ref_dim=16", "sr.heads=2"]
     summary = run_demo(
-        [f"root_dir={tmp_path}", *TINY, *tiny_sr, "action_repeat=2"],
+        [f"root_dir={tmp_path}", *TINY, *TINY_SR],
         pretrain_frames=2000,
         finetune_frames=1000,
         reps=50,

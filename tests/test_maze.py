@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import TINY
+from conftest import TINY, TINY_SR
 
 from selfref import envs, maze
 from selfref.replay import ReplayBuffer
@@ -234,15 +234,6 @@ def test_bad_input_is_one_line(
 
 
 # --------------------------------------------------------------------------- end to end
-SR_TINY = [
-    "action_repeat=2",
-    "sr.window=600",
-    "sr.ppo.num_steps=128",
-    "sr.ppo.update_epochs=2",
-    "sr.ppo.num_minibatches=4",
-    "sr.ref_dim=16",
-    "sr.heads=2",
-]
 
 
 def test_tiny_real_run_and_reuse(
@@ -250,7 +241,7 @@ def test_tiny_real_run_and_reuse(
 ) -> None:
     root, out = tmp_path / "runs", tmp_path / "out"
     args = ["--frames", "1000", "--seeds", "1", "--finetune-frames", "1000", "--panels", "2"]
-    args += ["--root", str(root), "--out", str(out), *TINY, *SR_TINY]
+    args += ["--root", str(root), "--out", str(out), *TINY, *TINY_SR]
     maze.main(args)
     printed = capfd.readouterr().out
     assert "[1/3] pretrain apt seed 0" in printed and "[3/3] finetune apt+sr seed 0" in printed

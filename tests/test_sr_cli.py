@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import TINY, compose_cfg, run_cli
+from conftest import TINY, TINY_SR, compose_cfg, run_cli
 from helpers import kill_after_checkpoint_and_resume
 
 from selfref.agents import METHODS
@@ -22,19 +22,7 @@ from selfref.train.workspace import Workspace, snapshot_path
 
 MAZE = "point_mass_maze"
 TASK = "point_mass_maze_reach_top_left"
-#: Tiny SR: episodes are 500 steps at action_repeat=2, so a 600-state window evicts in the
-#: second episode and a 128-step rollout fills mid-episode. Fewer PPO epochs/minibatches than
-#: CleanRL's keep the PPO updates from dominating the runtime.
-SR = [
-    "sr=on",
-    "sr.window=600",
-    "sr.ppo.num_steps=128",
-    "sr.ppo.update_epochs=2",
-    "sr.ppo.num_minibatches=4",
-    "sr.ref_dim=16",
-    "sr.heads=2",
-    "action_repeat=2",
-]
+SR = ["sr=on", *TINY_SR]
 PRE = ["domain=" + MAZE, "num_train_frames=2000", "snapshots=[1000]"]
 FIN = [
     f"task={TASK}",

@@ -49,6 +49,7 @@ commands:
   sweep      a grid of runs, local or on Slurm (docs/sweeps.md)   selfref sweep main --dry-run
   report     IQM, optimality gap, profiles, tables, report.html   selfref report runs/
   maze       point_mass_maze figures, APT vs APT + SR   selfref maze --frames 100000 --seeds 3
+  distill    an SR finetune's policy into the plain actor   selfref distill <finetune run dir>
   bandit     the paper's multi-armed bandit experiment   selfref bandit --out results/bandit
 
 Hydra options work as usual: --help, --cfg job, -m (multirun), hydra.run.dir=...
@@ -162,6 +163,12 @@ def maze_main(argv: Sequence[str]) -> None:
     maze(argv)
 
 
+def distill_main(argv: Sequence[str]) -> None:
+    from selfref.distill import main as distill
+
+    distill(argv)
+
+
 def report_main(argv: Sequence[str]) -> None:
     from selfref.report import main as report
 
@@ -175,6 +182,7 @@ TOOLS: dict[str, Callable[[Sequence[str]], None]] = {
     "sweep": sweep_main,
     "report": report_main,
     "maze": maze_main,
+    "distill": distill_main,
     "bandit": bandit_main,
 }
 
