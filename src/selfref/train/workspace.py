@@ -578,8 +578,7 @@ class Workspace:
         must not change the run (the `noise` ablation draws its reference vector anew)."""
         assert self.drift is not None
         agent = self.agent
-        devices = [self.device.index or 0] if self.device.type == "cuda" else []
-        with torch.random.fork_rng(devices=devices):
+        with self._forked_rng():
             obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
             refs = None
             if self.sr is not None:
@@ -588,11 +587,15 @@ class Workspace:
             std = agent.stddev(self.counters.global_step)
             self.drift.step(agent.actor, obs_t, agent._skill_tensor(meta), refs, std)
 
+    def _forked_rng(self) -> Any:
+        """Random draws inside leave the run's streams as they were (measuring is invisible)."""
+        devices = [self.device.index or 0] if self.device.type == "cuda" else []
+        return torch.random.fork_rng(devices=devices)
+
     def _end_episode_probes(self, after_seed_frames: bool) -> None:
         metrics: dict[str, float] = {}
         if self.intrinsic is not None:
-            devices = [self.device.index or 0] if self.device.type == "cuda" else []
-            with torch.random.fork_rng(devices=devices):
+            with self._forked_rng():
                 value = self.intrinsic.end_episode(count=self.pretrain and after_seed_frames)
             if value is not None:
                 metrics["train/intr_return"] = value
