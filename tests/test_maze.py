@@ -5,6 +5,8 @@ ReplayBuffer, the figures from synthetic data, one-line input errors, and a tiny
 from __future__ import annotations
 
 import math
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -219,6 +221,7 @@ def test_summarize_mean_and_standard_error() -> None:
         (["ddpg.hidden_dim"], "key=value"),
         (["nokey=1"], "nokey"),
         (["sr.k=0"], "sr.k=0"),
+        (["--workers", "0"], "--workers=0"),
     ],
 )
 def test_bad_input_is_one_line(
@@ -231,6 +234,75 @@ def test_bad_input_is_one_line(
     assert err.startswith("selfref: error: ") and err.count("\n") == 1, err
     assert needle in err
     assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------ runs side by side
+class FakeRuns:
+    """Stands in for `ensure_run`: records when each run starts and ends, fails on request."""
+
+    def __init__(self, fail: tuple[str, int] | None = None) -> None:
+        self.events: list[tuple[str, str]] = []
+        self.running = self.most = 0
+        self.fail = fail
+        self.lock = threading.Lock()
+
+    def __call__(self, config: str, overrides: list[str], label: str) -> Path:
+        opts = dict(o.split("=", 1) for o in overrides)
+        name = f"{config} sr={opts['sr']} seed={opts['seed']}"
+        with self.lock:
+            self.events.append(("start", name))
+            self.running += 1
+            self.most = max(self.most, self.running)
+        time.sleep(0.05)
+        with self.lock:
+            self.running -= 1
+            self.events.append(("end", name))
+        if self.fail == (opts["sr"], int(opts["seed"])):
+            raise maze.ConfigError(f"{name} failed")
+        return Path(name)
+
+
+def test_workers_run_side_by_side_and_finetune_waits_for_its_snapshot(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    fake = FakeRuns()
+    monkeypatch.setattr(maze, "ensure_run", fake)
+    runs, finetune = maze.run_all(maze.Plan(seeds=2, workers=2))
+    assert fake.most == 2
+    assert runs == {
+        (sr, seed): Path(f"pretrain sr={'on' if sr else 'off'} seed={seed}")
+        for seed in (0, 1)
+        for sr in (False, True)
+    }
+    assert list(runs) == [(False, 0), (True, 0), (False, 1), (True, 1)]
+    assert finetune == Path("finetune sr=on seed=0")
+    starts = [name for kind, name in fake.events if kind == "start"]
+    assert starts[-1] == "finetune sr=on seed=0"  # queued behind every pretraining run...
+    assert fake.events.index(("end", "pretrain sr=on seed=0")) < fake.events.index(
+        ("start", "finetune sr=on seed=0")  # ... and only once its snapshot exists
+    )
+
+
+def test_one_worker_runs_in_order_and_a_failure_starts_nothing_more(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    fake = FakeRuns()
+    monkeypatch.setattr(maze, "ensure_run", fake)
+    maze.run_all(maze.Plan(seeds=2))
+    assert fake.most == 1
+    assert [n for k, n in fake.events if k == "start"] == [
+        "pretrain sr=off seed=0", "pretrain sr=on seed=0", "pretrain sr=off seed=1",
+        "pretrain sr=on seed=1", "finetune sr=on seed=0",
+    ]  # fmt: skip
+
+    fake = FakeRuns(fail=("on", 0))
+    monkeypatch.setattr(maze, "ensure_run", fake)
+    with pytest.raises(maze.ConfigError, match="sr=on seed=0 failed"):
+        maze.run_all(maze.Plan(seeds=2))
+    assert [n for k, n in fake.events if k == "start"] == [
+        "pretrain sr=off seed=0",
+        "pretrain sr=on seed=0",
+    ]
 
 
 # --------------------------------------------------------------------------- end to end

@@ -11,8 +11,9 @@ trajectories the query retrieves.
 
     selfref maze --frames 100000 --seeds 3 torch_threads=1
 
-Runs go through the real `selfref pretrain|finetune` CLI (a subprocess each, one at a time) and
-are reused when finished. docs/maze.md explains the figures and the choices behind them.
+Runs go through the real `selfref pretrain|finetune` CLI (a subprocess each; `--workers N`
+runs N side by side) and are reused when finished. docs/maze.md explains the figures and the
+choices behind them.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -522,6 +524,7 @@ class Plan:
     root: Path = Path("runs/maze")
     out: Path = Path("results/maze")
     panels: int = 4
+    workers: int = 1
     extra: list[str] = field(default_factory=list)
 
     def validate(self) -> None:
@@ -529,7 +532,8 @@ class Plan:
         from selfref.agents import check_agent
 
         check_agent(self.agent, pretrain=True)
-        for name, low in (("frames", 4), ("seeds", 1), ("finetune_frames", 1), ("panels", 1)):
+        for name, low in (("frames", 4), ("seeds", 1), ("finetune_frames", 1), ("panels", 1),
+                          ("workers", 1)):  # fmt: skip
             value = getattr(self, name)
             if not isinstance(value, int) or value < low:
                 raise ConfigError(
@@ -656,6 +660,41 @@ def trace_queries(ws: Workspace, seed: int) -> QueryTrace:
     )
 
 
+def run_all(plan: Plan) -> tuple[dict[tuple[bool, int], Path], Path]:
+    """Every pretraining run, then the finetuning of the first seed's SR run, up to
+    `plan.workers` at a time in that order (the finetuning joins the queue once its snapshot
+    exists). A failed run stops the queue: the runs already going finish, no other starts.
+    Returns the pretraining run directories by (sr, seed) and the finetuning one."""
+    jobs = [(sr, seed) for seed in range(plan.seeds) for sr in (False, True)]
+    total = len(jobs) + 1
+    queue: list[tuple[str, list[str], str, tuple[bool, int] | None]] = []
+    for i, (sr, seed) in enumerate(jobs, 1):
+        label = f"[{i}/{total}] pretrain {method_label(plan.agent, sr)} seed {seed} "
+        label += f"({plan.frames:,} frames)"
+        queue.append(("pretrain", plan.pretrain_overrides(sr, seed), label, (sr, seed)))
+    runs: dict[tuple[bool, int], Path] = {}
+    finetune_dir: Path | None = None
+    with ThreadPoolExecutor(max_workers=plan.workers) as pool:
+        running: dict[Future[Path], tuple[bool, int] | None] = {}
+        while queue or running:
+            while queue and len(running) < plan.workers:
+                config, overrides, label, key = queue.pop(0)
+                running[pool.submit(ensure_run, config, overrides, label)] = key
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for job in done:
+                key = running.pop(job)
+                if key is None:
+                    finetune_dir = job.result()
+                    continue
+                runs[key] = job.result()  # a failure raises here; `with` waits for the rest
+                if key == (True, 0):
+                    label = f"[{total}/{total}] finetune {method_label(plan.agent, True)} "
+                    label += f"seed 0 on {plan.task} ({plan.finetune_frames:,} frames)"
+                    queue.append(("finetune", plan.finetune_overrides(0), label, None))
+    assert finetune_dir is not None
+    return dict(sorted(runs.items(), key=lambda kv: kv[0][::-1])), finetune_dir
+
+
 # ------------------------------------------------------------------------------------- main
 def run(plan: Plan) -> dict[str, list[Path]]:
     """Every run, figure and table; returns the written files by figure."""
@@ -669,18 +708,11 @@ def run(plan: Plan) -> dict[str, list[Path]]:
     compose("finetune", plan.finetune_overrides(0))
 
     seeds = list(range(plan.seeds))
-    jobs = [(sr, seed) for seed in seeds for sr in (False, True)]
-    total = len(jobs) + 1
-    visited: dict[tuple[str, int], VisitedStates] = {}
-    runs: dict[tuple[bool, int], Path] = {}
-    for i, (sr, seed) in enumerate(jobs, 1):
-        name = method_label(plan.agent, sr)
-        label = f"[{i}/{total}] pretrain {name} seed {seed} ({plan.frames:,} frames)"
-        runs[sr, seed] = ensure_run("pretrain", plan.pretrain_overrides(sr, seed), label)
-        visited[name, seed] = load_visited(runs[sr, seed])
-    label = f"[{total}/{total}] finetune {method_label(plan.agent, True)} seed {seeds[0]} on "
-    label += f"{plan.task} ({plan.finetune_frames:,} frames)"
-    finetune_dir = ensure_run("finetune", plan.finetune_overrides(seeds[0]), label)
+    runs, finetune_dir = run_all(plan)
+    visited = {
+        (method_label(plan.agent, sr), seed): load_visited(run_dir)
+        for (sr, seed), run_dir in runs.items()
+    }
 
     frames = quarters(plan.frames)
     out: dict[str, list[Path]] = {}
@@ -795,6 +827,13 @@ def parse_args(argv: Sequence[str]) -> Plan:
         default=4,
         help="episode steps drawn in each query figure (default %(default)s)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="runs side by side (default %(default)s; give each a share of the cores with "
+        "torch_threads=...)",
+    )
     p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
     args = p.parse_intermixed_args(list(argv))
     return Plan(
@@ -806,6 +845,7 @@ def parse_args(argv: Sequence[str]) -> Plan:
         root=args.root,
         out=args.out,
         panels=args.panels,
+        workers=args.workers,
         extra=list(args.overrides),
     )
 

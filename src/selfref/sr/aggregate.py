@@ -199,8 +199,6 @@ def project_many(
         agg.fold(consumers[i][1]) if agg.fold_pays(b, consumers[i][1].shape[-1]) else None
         for i, agg in zip(linear, aggs, strict=True)
     ]
-    queries = [f.query_bias if False else None for f in folds]  # placeholder, replaced below
-    del queries
     qf = [
         (f.query, f.query_bias) if f is not None else agg._query_fold()
         for f, agg in zip(folds, aggs, strict=True)
