@@ -70,6 +70,19 @@ def test_coverage_and_entropy_of_three_cells() -> None:
     assert maze.visitation_entropy(xy) == pytest.approx(1.5 * math.log(2) / math.log(REACHABLE))
 
 
+def test_room_coverage_by_hand() -> None:
+    # Each room holds 100 cells, 11 of them wall (the 44 wall cells split evenly): 89 reachable.
+    rooms = {"top_left": [(15, 2), (19, 0)], "bottom_right": [(0, 19)], "top_right": []}
+    xy = np.array([centre(r, c) for cells in rooms.values() for r, c in cells] + [centre(3, 3)])
+    cov = maze.room_coverage(xy)
+    assert cov == pytest.approx(
+        {"top_left": 2 / 89, "top_right": 0.0, "bottom_left": 1 / 89, "bottom_right": 1 / 89}
+    )
+    full = [centre(r, c) for r in range(10, 20) for c in range(10, 20) if not WALL[r, c]]
+    assert maze.room_coverage(np.array(full))["top_right"] == pytest.approx(1.0)
+    assert sum(maze.room_coverage(np.array(full)).values()) == pytest.approx(1.0)
+
+
 def test_uniform_visitation_over_reachable_cells() -> None:
     cells = [centre(r, c) for r in range(20) for c in range(20) if not WALL[r, c]]
     xy = np.repeat(np.array(cells), 3, axis=0)
@@ -195,9 +208,13 @@ def test_summarize_mean_and_standard_error() -> None:
             "frames": [10, 10, 10, 10],
             "coverage": [0.1, 0.2, 0.6, 0.4],
             "entropy": [0.5, 0.5, 0.5, 0.7],
+            "room_bottom_right": [0.0, 0.3, 0.3, 1.0],
         }
     )
     s = maze.summarize(table).set_index("method")
+    assert s.loc["a", "room_bottom_right"] == pytest.approx(0.2)
+    # sample sd of (0, 0.3, 0.3) = sqrt(0.03), s.e. = sqrt(0.03 / 3) = 0.1
+    assert s.loc["a", "room_bottom_right_se"] == pytest.approx(0.1)
     assert s.loc["a", "coverage"] == pytest.approx(0.3)
     # sample sd of (0.1, 0.2, 0.6) = sqrt(0.07), s.e. = sqrt(0.07 / 3)
     assert s.loc["a", "coverage_se"] == pytest.approx(math.sqrt(0.07 / 3))
@@ -328,6 +345,8 @@ def test_tiny_real_run_and_reuse(
     assert table["states"].tolist() == [125, 250, 375, 501] * 2
     assert table["coverage"].between(1 / REACHABLE, 1).all()
     assert table["entropy"].between(0, 1).all()
+    rooms = table[[f"room_{name}" for name in maze.ROOMS]]
+    np.testing.assert_allclose((rooms * 89).sum(axis=1), table["cells"])  # 89 cells a room
     # Both runs take the same uniform random actions in their seed frames (500): same states.
     first = table[table["frames"] == 250].set_index("method")
     assert first.loc["apt", "coverage"] == first.loc["apt+sr", "coverage"]

@@ -138,6 +138,29 @@ def coverage(xy: np.ndarray, grid: int = GRID) -> float:
     return float((visit_counts(xy, grid)[reachable] > 0).sum() / reachable.sum())
 
 
+#: The four rooms by the signs of (x, y); the mass starts in the top-left one, so the
+#: bottom-right room, behind both of the cross's arms, is the hardest to reach.
+ROOMS: dict[str, tuple[int, int]] = {
+    "top_left": (-1, 1),
+    "top_right": (1, 1),
+    "bottom_left": (-1, -1),
+    "bottom_right": (1, -1),
+}
+FAR_ROOM = "bottom_right"
+
+
+def room_coverage(xy: np.ndarray, grid: int = GRID) -> dict[str, float]:
+    """Per room, the fraction of its reachable cells holding at least one state."""
+    reachable = ~wall_cells(grid)
+    visited = (visit_counts(xy, grid) > 0) & reachable
+    upper = np.arange(grid) >= grid // 2  # rows (y) and columns (x) in the positive half
+    out = {}
+    for name, (sx, sy) in ROOMS.items():
+        room = (upper == (sy > 0))[:, None] & (upper == (sx > 0))[None, :]
+        out[name] = float(visited[room].sum() / reachable[room].sum())
+    return out
+
+
 def visitation_entropy(xy: np.ndarray, grid: int = GRID) -> float:
     """Shannon entropy (nats) of the states' distribution over reachable cells, divided by
     log(#reachable cells): 1 for uniform visitation, 0 for one cell, comparable across grids."""
@@ -227,7 +250,8 @@ def load_visited(run_dir: Path) -> VisitedStates:
 def coverage_table(
     visited: dict[tuple[str, int], VisitedStates], frames: Sequence[int], grid: int = GRID
 ) -> pd.DataFrame:
-    """One row per (method, seed, frames): coverage, normalised entropy, visited cells, states."""
+    """One row per (method, seed, frames): coverage, normalised entropy, visited cells, states,
+    and each room's coverage (`room_<name>`)."""
     rows = []
     for (method, seed), run in visited.items():
         for f in frames:
@@ -241,6 +265,7 @@ def coverage_table(
                     "entropy": visitation_entropy(xy, grid),
                     "cells": int((visit_counts(xy, grid)[~wall_cells(grid)] > 0).sum()),
                     "states": len(xy),
+                    **{f"room_{k}": v for k, v in room_coverage(xy, grid).items()},
                 }
             )
     return pd.DataFrame(rows)
@@ -249,9 +274,10 @@ def coverage_table(
 def summarize(table: pd.DataFrame) -> pd.DataFrame:
     """Mean and standard error over seeds (s.e. 0 with one seed) per method and frames."""
     groups = table.groupby(["method", "frames"], sort=False)
-    out = groups[["coverage", "entropy"]].mean()
+    cols = [c for c in ("coverage", "entropy", f"room_{FAR_ROOM}") if c in table]
+    out = groups[cols].mean()
     n = groups.size()
-    for col in ("coverage", "entropy"):
+    for col in cols:
         sd = groups[col].std(ddof=1).fillna(0.0)
         out[f"{col}_se"] = sd / np.sqrt(n)
     out["seeds"] = n
@@ -350,14 +376,18 @@ def plot_visitation(
 
 
 def plot_coverage(table: pd.DataFrame, stem: Path) -> list[Path]:
-    """Coverage and normalised visitation entropy against frames: each seed, and mean ± s.e."""
+    """Coverage, normalised visitation entropy and the far room's coverage against frames: each
+    seed, and mean ± s.e."""
     summary = summarize(table)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     titles = {
         "coverage": "coverage (fraction of reachable cells visited)",
         "entropy": "visitation entropy / log(#reachable cells)",
+        f"room_{FAR_ROOM}": f"coverage of the {FAR_ROOM.replace('_', '-')} room "
+        "(farthest from the start)",
     }
-    for ax, col in zip(axes, ("coverage", "entropy"), strict=True):
+    titles = {k: v for k, v in titles.items() if k in table}
+    fig, axes = plt.subplots(1, len(titles), figsize=(4.5 * len(titles), 3.4))
+    for ax, col in zip(axes, titles, strict=True):
         for m in table["method"].unique():
             style = STYLE["+sr" in m]
             per = table[table["method"] == m]
@@ -752,12 +782,18 @@ def run(plan: Plan) -> dict[str, list[Path]]:
         ]
 
     summary = summarize(table)
-    print("\nselfref maze: coverage and normalised visitation entropy (mean ± s.e. over seeds)")
-    for row in summary.itertuples():
+    print(
+        "\nselfref maze: coverage, normalised visitation entropy and the far "
+        f"({FAR_ROOM.replace('_', '-')}) room's coverage (mean ± s.e. over seeds)"
+    )
+    far = f"room_{FAR_ROOM}"
+    for row in summary.to_dict("records"):
         print(
-            f"  {display_name(str(row.method)):>10}  {int(row.frames):>8,} frames  coverage "
-            f"{row.coverage:.3f} ± {row.coverage_se:.3f}  entropy {row.entropy:.3f} ± "
-            f"{row.entropy_se:.3f}"
+            f"  {display_name(str(row['method'])):>10}  {int(row['frames']):>8,} frames  "
+            + "  ".join(
+                f"{name} {row[col]:.3f} ± {row[col + '_se']:.3f}"
+                for name, col in (("coverage", "coverage"), ("entropy", "entropy"), ("far", far))
+            )
         )
     print("selfref maze: written")
     for paths in out.values():
