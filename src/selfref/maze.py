@@ -132,12 +132,6 @@ def visit_counts(xy: np.ndarray, grid: int = GRID) -> np.ndarray:
     return counts
 
 
-def coverage(xy: np.ndarray, grid: int = GRID) -> float:
-    """Fraction of the reachable cells holding at least one state."""
-    reachable = ~wall_cells(grid)
-    return float((visit_counts(xy, grid)[reachable] > 0).sum() / reachable.sum())
-
-
 #: The four rooms by the signs of (x, y); the mass starts in the top-left one, so the
 #: bottom-right room, behind both of the cross's arms, is the hardest to reach.
 ROOMS: dict[str, tuple[int, int]] = {
@@ -149,28 +143,43 @@ ROOMS: dict[str, tuple[int, int]] = {
 FAR_ROOM = "bottom_right"
 
 
-def room_coverage(xy: np.ndarray, grid: int = GRID) -> dict[str, float]:
-    """Per room, the fraction of its reachable cells holding at least one state."""
+def cell_stats(counts: np.ndarray) -> dict[str, float]:
+    """From one `visit_counts` grid: coverage, normalised entropy, visited reachable cells and
+    each room's coverage (`room_<name>`), so a table row assigns its states to cells once."""
+    grid = counts.shape[0]
     reachable = ~wall_cells(grid)
-    visited = (visit_counts(xy, grid) > 0) & reachable
+    visited = (counts > 0) & reachable
+    total = counts[reachable].sum()
+    p = counts[visited] / max(total, 1)
+    # Entropy divided by log(#reachable cells): 1 for uniform visitation, 0 for one cell.
+    entropy = float(-(p * np.log(p)).sum() / np.log(reachable.sum())) if total else 0.0
+    out = {
+        "coverage": float(visited.sum() / reachable.sum()),
+        "entropy": entropy,
+        "cells": int(visited.sum()),
+    }
     upper = np.arange(grid) >= grid // 2  # rows (y) and columns (x) in the positive half
-    out = {}
     for name, (sx, sy) in ROOMS.items():
         room = (upper == (sy > 0))[:, None] & (upper == (sx > 0))[None, :]
-        out[name] = float(visited[room].sum() / reachable[room].sum())
+        out[f"room_{name}"] = float(visited[room].sum() / reachable[room].sum())
     return out
+
+
+def coverage(xy: np.ndarray, grid: int = GRID) -> float:
+    """Fraction of the reachable cells holding at least one state."""
+    return cell_stats(visit_counts(xy, grid))["coverage"]
+
+
+def room_coverage(xy: np.ndarray, grid: int = GRID) -> dict[str, float]:
+    """Per room, the fraction of its reachable cells holding at least one state."""
+    stats = cell_stats(visit_counts(xy, grid))
+    return {name: stats[f"room_{name}"] for name in ROOMS}
 
 
 def visitation_entropy(xy: np.ndarray, grid: int = GRID) -> float:
     """Shannon entropy (nats) of the states' distribution over reachable cells, divided by
     log(#reachable cells): 1 for uniform visitation, 0 for one cell, comparable across grids."""
-    reachable = ~wall_cells(grid)
-    counts = visit_counts(xy, grid)[reachable].astype(np.float64)
-    total = counts.sum()
-    if total == 0:
-        return 0.0
-    p = counts[counts > 0] / total
-    return float(-(p * np.log(p)).sum() / np.log(reachable.sum()))
+    return cell_stats(visit_counts(xy, grid))["entropy"]
 
 
 def quarters(frames: int) -> list[int]:
@@ -261,11 +270,8 @@ def coverage_table(
                     "method": method,
                     "seed": seed,
                     "frames": f,
-                    "coverage": coverage(xy, grid),
-                    "entropy": visitation_entropy(xy, grid),
-                    "cells": int((visit_counts(xy, grid)[~wall_cells(grid)] > 0).sum()),
+                    **cell_stats(visit_counts(xy, grid)),
                     "states": len(xy),
-                    **{f"room_{k}": v for k, v in room_coverage(xy, grid).items()},
                 }
             )
     return pd.DataFrame(rows)
