@@ -141,3 +141,27 @@ def test_demo_refuses_overrides_of_what_it_sets(tmp_path):
 
     with pytest.raises(ConfigError, match="the demo sets sr itself"):
         run_demo([f"root_dir={tmp_path}", "sr=on"])
+
+
+def test_demo_help_prints_usage_and_runs_nothing(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    main(["demo", "--help"])
+    assert capsys.readouterr().out.startswith("usage: selfref demo [key=value ...]")
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("arg", "message"),
+    [
+        ("--frames", "takes key=value overrides, not '--frames'"),
+        ("sr.k=0", "sr.k=0 is invalid; valid values: integers >= 1"),  # only the SR runs use sr
+        ("nosuchkey=1", "bad demo override: Could not override 'nosuchkey'"),
+    ],
+)
+def test_demo_checks_every_run_before_the_first_starts(arg, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main(["demo", f"root_dir={tmp_path}", arg])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not any(tmp_path.iterdir())  # nothing ran, nothing written

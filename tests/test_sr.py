@@ -23,7 +23,7 @@ from selfref.errors import ConfigError
 from selfref.replay import ReplayBuffer
 from selfref.sr import Aggregator, PPOConfig, QueryModule, ReferenceMemory, SelfReference, SRConfig
 from selfref.sr.aggregate import mix, project_many
-from selfref.sr.memory import archive_size, top_k
+from selfref.sr.memory import archive_size, normalise, top_k
 
 CPU = torch.device("cpu")
 OBS, ACT = 6, 2
@@ -655,8 +655,7 @@ def fill_replay(
     specs: dict[str, Any] = {}
     if agent.skill_dim:
         specs["skill"] = ((agent.skill_dim,), np.float32)
-    if sr.uses_ids:  # int32, as the workspace stores them (test 5 covers int64)
-        specs["sr_keys"] = ((sr.k,), np.int32)
+    specs.update(sr.extra_specs())  # int32 ids, as the workspace stores them (test 5: int64)
     replay = ReplayBuffer(OBS, ACT, capacity=capacity, nstep=3, extra_specs=specs)
     metrics: dict[str, float] = {}
     for _ in range(episodes):
@@ -666,7 +665,7 @@ def fill_replay(
         for t in range(length):
             ids, m = sr.retrieve(s, meta.get("skill"))
             metrics.update(m)
-            keys = {} if ids is None else {"sr_keys": ids}
+            keys = sr.transition_extras(ids)
             a = agent.act(s, meta, 100, False, sr_keys=ids)
             assert a.shape == (ACT,) and np.isfinite(a).all() and (np.abs(a) <= 1).all()
             s2 = rng.standard_normal(OBS).astype(np.float32)
@@ -675,7 +674,7 @@ def fill_replay(
             metrics.update(sr.record(s, a, s2, r, t == length - 1))
             s = s2
         ids, _ = sr.retrieve(s, meta.get("skill"), record=False)
-        keys = {} if ids is None else {"sr_keys": ids}
+        keys = sr.transition_extras(ids)
         metrics.update(sr.end_episode())
         replay.end_episode(s, **meta, **keys)
     return replay, metrics
@@ -850,6 +849,75 @@ def test_every_method_updates_with_sr(name, mode, requery):
         assert metrics and all(np.isfinite(v) for v in metrics.values()), metrics
 
 
+def _brute_force_ids(mem, queries: np.ndarray, k: int, exclude: np.ndarray) -> list[set]:
+    """Top-k cosine over the window's states by numpy, each row's excluded ids left out."""
+    window = np.arange(mem.oldest_searchable, mem.total)
+    states = mem.states[window % mem.capacity]
+    sims = normalise(queries) @ normalise(states).T
+    out = []
+    for row, (first, last) in zip(sims, exclude, strict=True):
+        allowed = ~((window >= first) & (window <= last))
+        order = np.argsort(-np.where(allowed, row, -np.inf), kind="stable")[:k]
+        out.append({int(window[j]) for j in order if allowed[j]})
+    return out
+
+
+@pytest.mark.parametrize("backend", ["faiss", "torch"])
+def test_search_with_excluded_ranges_equals_brute_force(backend):
+    rng = np.random.default_rng(5)
+    mem = ReferenceMemory(6, window=50, archive=120, traj_len=2, backend=backend)
+    for n in (13, 20, 9, 17):  # 59 states: the window has evicted the oldest
+        mem.add_episode(rng.standard_normal((n, 6)).astype(np.float32))
+    queries = rng.standard_normal((5, 6)).astype(np.float32)
+    exclude = np.array([[13, 32], [42, 58], [0, -1], [9, 58], [33, 41]])  # the last: empty
+    ids, _ = mem.search(queries, 4, exclude)
+    for row, want in zip(ids, _brute_force_ids(mem, queries, 4, exclude), strict=True):
+        assert set(row[row >= 0].tolist()) == want
+    assert (ids[3] == -1).all()  # [9, 58] covers the whole window (ids 9..58)
+    drawn = mem.random_ids(5, 30, np.random.default_rng(0), exclude)
+    for row, (first, last) in zip(drawn, exclude, strict=True):
+        live = row[row >= 0]
+        assert ((live >= mem.oldest_searchable) & (live < mem.total)).all()
+        assert not ((live >= first) & (live <= last)).any()
+    assert (drawn[3] == -1).all() and (drawn[[0, 1, 2, 4]] >= 0).all()
+
+
+@pytest.mark.parametrize("mode", ["nn", "query"])
+def test_requery_repeats_the_act_time_search_without_the_rows_own_episode(mode):
+    """`sr.requery` at update time: a row's own episode (appended since it was acted) is never
+    retrieved; the last finished episode's rows, whose search set has not changed since, get
+    exactly the ids retrieved at act time when they queried with the state (`nn`, and the
+    pretraining episodes that query with s_t); the others match a brute-force search."""
+    rng = np.random.default_rng(3)
+    agent = sr_agent("rnd", sr_cfg(mode, requery=True, window=300), archive=400)
+    sr = agent.sr
+    replay, _ = fill_replay(agent, 4, rng, length=20)
+    rows = np.arange(replay.size)
+    first = replay.extras["sr_episode_first"][rows, 0]
+    learned = replay.extras["sr_learned"][rows, 0]
+    episode = replay.episode[rows]
+    assert first.tolist() == np.repeat([0, 21, 42, 63], 21).tolist()  # 20 steps + final state
+    want_learned = [1, 0, 1, 0] if mode == "query" else [0, 0, 0, 0]  # the half-episode rule
+    assert learned.tolist() == np.repeat(want_learned, 21).tolist()
+    extras = {
+        "sr_episode_first": torch.as_tensor(replay.extras["sr_episode_first"][rows]),
+        "sr_learned": torch.as_tensor(replay.extras["sr_learned"][rows]),
+    }
+    obs = torch.as_tensor(replay.obs[rows])
+    ids = sr.requery(obs, None, extras).numpy()
+    own = sr.memory.episode_range(first)
+    assert not ((ids >= own[:, :1]) & (ids <= own[:, 1:])).any()
+    stored = replay.extras["sr_keys"][rows]
+    last = episode == episode.max()
+    np.testing.assert_array_equal(np.sort(ids[last], 1), np.sort(stored[last], 1))
+    by_state = learned < 0.5
+    truth = _brute_force_ids(sr.memory, replay.obs[rows], sr.k, own)
+    for i in np.flatnonzero(by_state):
+        assert set(ids[i].tolist()) == truth[i]
+    if mode == "query":  # learned rows query with a sampled query, not the state
+        assert any(set(ids[i].tolist()) != truth[i] for i in np.flatnonzero(~by_state))
+
+
 # --------------------------------------------------------------------- 12. config validation
 @pytest.mark.parametrize(
     ("override", "patterns"),
@@ -862,6 +930,13 @@ def test_every_method_updates_with_sr(name, mode, requery):
         ({"encoder": "rnn"}, ["'rnn'", "linear, mlp"]),
         ({"ref_dim": 10, "heads": 4}, ["sr.ref_dim=10", "sr.heads=4"]),
         ({"ppo": {"num_steps": 0}}, ["sr.ppo.num_steps=0", "integers >= 1"]),
+        ({"requery": "maybe"}, ["sr.requery='maybe'", "true, false"]),
+        ({"out_proj": "perhaps"}, ["sr.out_proj='perhaps'", "true, false"]),
+        ({"ppo": {"norm_adv": 1}}, ["sr.ppo.norm_adv=1", "true, false"]),
+        ({"ppo": {"lr": -1}}, ["sr.ppo.lr=-1", "(0, inf)"]),
+        ({"ppo": {"gamma": 5}}, ["sr.ppo.gamma=5", "[0, 1]"]),
+        ({"ppo": {"clip_coef": -1.0}}, ["sr.ppo.clip_coef=-1.0", "(0, inf)"]),
+        ({"ppo": {"identity_coef": -0.5}}, ["sr.ppo.identity_coef=-0.5", "[0, inf)"]),
         ({"ppo": {"epochs": 3}}, ["epochs", "update_epochs"]),
         ({"kk": 3}, ["kk", "window"]),
     ],

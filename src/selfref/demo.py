@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
+from omegaconf.errors import OmegaConfBaseException
 
 from selfref.cli import CONFIG_PATH
 from selfref.errors import ConfigError
@@ -36,8 +38,14 @@ OWN_KEYS = ("agent", "sr", "domain", "task", "snapshot_ts", "snapshots", "num_tr
 
 
 def _workspace(config: str, overrides: list[str]) -> Workspace:
-    with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
-        cfg = compose(config_name=config, overrides=overrides)
+    """The run's workspace (validated, nothing built or written yet); a bad override is a
+    one-line ConfigError, as on the `selfref pretrain/finetune` command line."""
+    try:
+        with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
+            cfg = compose(config_name=config, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"bad demo override: {first}") from None
     return Workspace(cfg, cfg.run_dir)
 
 
@@ -62,27 +70,43 @@ def run_demo(
     start = time.perf_counter()
     common = [*DEMO_OVERRIDES, *extra]
     steps = 5
-    pretrained: dict[bool, Workspace] = {}
-    for i, sr in enumerate((False, True), 1):
+    pretrain_overrides = {
+        sr: [
+            f"agent={AGENT}",
+            f"domain={DOMAIN}",
+            f"sr={'on' if sr else 'off'}",
+            f"num_train_frames={pretrain_frames}",
+            f"snapshots=[{pretrain_frames}]",
+            "keep_checkpoint=true",  # its replay holds the visited states for the figures
+            *common,
+        ]
+        for sr in (False, True)
+    }
+    finetune_overrides = {
+        sr: [
+            f"agent={AGENT}",
+            f"task={TASK}",
+            f"sr={'on' if sr else 'off'}",
+            f"snapshot_ts={pretrain_frames}",
+            f"num_train_frames={finetune_frames}",
+            f"eval_every_frames={max(finetune_frames // 2, 1)}",
+            "num_eval_episodes=5",
+            *common,
+        ]
+        for sr in (False, True)
+    }
+    # Every run's config is checked before the first one starts: a bad override fails in a
+    # second, not after minutes of pretraining. (A finetune's workspace needs its snapshot, so
+    # it is built when its turn comes; the overrides it shares are checked by the pretraining
+    # runs' workspaces.)
+    pretrained = {sr: _workspace("pretrain", o) for sr, o in pretrain_overrides.items()}
+    for sr, ws in pretrained.items():
         print(
-            f"selfref demo: {i}/{steps} pretraining {_label(sr)} on {DOMAIN} "
+            f"selfref demo: {int(sr) + 1}/{steps} pretraining {_label(sr)} on {DOMAIN} "
             f"({pretrain_frames:,} reward-free frames)",
             flush=True,
         )
-        ws = _workspace(
-            "pretrain",
-            [
-                f"agent={AGENT}",
-                f"domain={DOMAIN}",
-                f"sr={'on' if sr else 'off'}",
-                f"num_train_frames={pretrain_frames}",
-                f"snapshots=[{pretrain_frames}]",
-                "keep_checkpoint=true",  # its replay holds the visited states for the figures
-                *common,
-            ],
-        )
         ws.run()
-        pretrained[sr] = ws
     finetuned: dict[bool, dict[str, Any]] = {}
     for i, sr in enumerate((False, True), 3):
         print(
@@ -90,19 +114,7 @@ def run_demo(
             f"({finetune_frames:,} frames)",
             flush=True,
         )
-        ws = _workspace(
-            "finetune",
-            [
-                f"agent={AGENT}",
-                f"task={TASK}",
-                f"sr={'on' if sr else 'off'}",
-                f"snapshot_ts={pretrain_frames}",
-                f"num_train_frames={finetune_frames}",
-                f"eval_every_frames={max(finetune_frames // 2, 1)}",
-                "num_eval_episodes=5",
-                *common,
-            ],
-        )
+        ws = _workspace("finetune", finetune_overrides[sr])
         finetuned[sr] = {"result": ws.run(), "run_dir": str(ws.run_dir)}
 
     print(f"selfref demo: {steps}/{steps} report and maze figures", flush=True)

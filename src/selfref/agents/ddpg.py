@@ -319,8 +319,10 @@ class DDPG:
         keys: Tensor | None
         next_keys: Tensor | None
         if self.sr.cfg.requery and self.sr.uses_ids:
-            keys = self.sr.requery(batch.obs, batch.extras.get("skill"))
-            next_keys = self.sr.requery(batch.next_obs, batch.next_extras.get("skill"))
+            keys = self.sr.requery(batch.obs, batch.extras.get("skill"), batch.extras)
+            next_keys = self.sr.requery(
+                batch.next_obs, batch.next_extras.get("skill"), batch.next_extras
+            )
         else:
             keys, next_keys = batch.extras.get("sr_keys"), batch.next_extras.get("sr_keys")
         if keys is not None and next_keys is not None:  # one gather for both

@@ -249,18 +249,53 @@ class ReferenceMemory:
         self.searchable = min(self.window, self.searchable + len(new))
 
     # ------------------------------------------------------------------------------- reading
-    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def search(
+        self, queries: np.ndarray, k: int, exclude: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Ids of the k most cosine-similar window states to each query (−1 where fewer than k
-        are stored) and their similarities. queries: (n, obs_dim)."""
-        scores, pos = self.backend.search(normalise(np.atleast_2d(queries)), k)
-        ids = np.where(pos >= 0, pos + self.oldest_searchable, -1)
-        return ids.astype(np.int64), scores
+        are stored) and their similarities. queries: (n, obs_dim). `exclude` (n, 2): per query
+        an id range [first, last] that must not be returned (`sr.requery`: the transition's own
+        episode); searched exactly, as the best k + (widest range) and then filtered."""
+        if exclude is None:
+            scores, pos = self.backend.search(normalise(np.atleast_2d(queries)), k)
+            ids = np.where(pos >= 0, pos + self.oldest_searchable, -1)
+            return ids.astype(np.int64), scores
+        first, last = exclude[:, :1], exclude[:, 1:]
+        wide = int(np.clip(last - first + 1, 0, None).max(initial=0))
+        ids, scores = self.search(queries, min(k + wide, max(self.searchable, k)))
+        keep = (ids >= 0) & ~((ids >= first) & (ids <= last))
+        order = np.argsort(~keep, axis=1, kind="stable")[:, :k]  # kept ones first, by score
+        ids, scores, keep = (np.take_along_axis(a, order, 1) for a in (ids, scores, keep))
+        return np.where(keep, ids, -1), np.where(keep, scores, -np.inf).astype(np.float32)
 
-    def random_ids(self, n: int, k: int, rng: np.random.Generator) -> np.ndarray:
-        """k uniformly drawn window ids per row (the `random` ablation)."""
+    def random_ids(
+        self, n: int, k: int, rng: np.random.Generator, exclude: np.ndarray | None = None
+    ) -> np.ndarray:
+        """k uniformly drawn window ids per row (the `random` ablation), none in the row's
+        `exclude` range [first, last] (redrawn), −1 where the window has no other state."""
         if self.searchable == 0:
             return np.full((n, k), -1, np.int64)
-        return rng.integers(self.oldest_searchable, self.total, size=(n, k))
+        ids = rng.integers(self.oldest_searchable, self.total, size=(n, k))
+        if exclude is None:
+            return ids
+        lo = np.maximum(exclude[:, :1], self.oldest_searchable)
+        hi = np.minimum(exclude[:, 1:], self.total - 1)
+        empty = (hi - lo + 1 >= self.searchable)[:, 0]  # the range covers the whole window
+        bad = (ids >= exclude[:, :1]) & (ids <= exclude[:, 1:]) & ~empty[:, None]
+        while bad.any():
+            ids[bad] = rng.integers(self.oldest_searchable, self.total, size=int(bad.sum()))
+            bad = (ids >= exclude[:, :1]) & (ids <= exclude[:, 1:]) & ~empty[:, None]
+        ids[empty] = -1
+        return ids
+
+    def episode_range(self, first: np.ndarray) -> np.ndarray:
+        """(n,) ids at which episodes begin (the memory's `total` when they started) → (n, 2)
+        [first, last] id ranges of those episodes once appended; an empty range (last < first)
+        for an episode not appended yet (it is the current one) or no longer archived."""
+        first = np.asarray(first, np.int64)
+        held = (first < self.total) & (first >= self.total - self.capacity)
+        last = np.where(held, self.episode_last[first % self.capacity], first - 1)
+        return np.stack([first, last], axis=1)
 
     def _rows(self, ids: np.ndarray) -> np.ndarray:
         return np.where(ids >= 0, ids % self.capacity, self.sentinel)

@@ -91,10 +91,41 @@ class SRConfig:
             raise ConfigError(
                 f"unknown sr.backend {self.backend!r}; valid choices: {', '.join(BACKENDS)}"
             )
+        own = (
+            "enabled",
+            "requery",
+            "out_proj",
+            "freeze_critic_aggregator",
+            "reuse_critic_reference",
+        )
+        ppo = ("norm_adv", "clip_vloss", "anneal_lr", "norm_reward")
+        flags = {k: getattr(self, k) for k in own} | {f"ppo.{k}": getattr(self.ppo, k) for k in ppo}
+        for name, value in flags.items():
+            if not isinstance(value, bool):
+                raise ConfigError(f"sr.{name}={value!r} is invalid; valid values: true, false")
         for key in ("num_steps", "num_minibatches", "update_epochs", "hidden_dim"):
             value = getattr(self.ppo, key)
-            if not isinstance(value, int) or value < 1:
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"sr.ppo.{key}={value!r} is invalid; valid values: integers >= 1")
+        # (low, high, low included, high included) for each real-valued PPO setting.
+        ranges = {
+            "lr": (0.0, math.inf, False, False),
+            "gamma": (0.0, 1.0, True, True),
+            "gae_lambda": (0.0, 1.0, True, True),
+            "clip_coef": (0.0, math.inf, False, False),
+            "ent_coef": (0.0, math.inf, True, False),
+            "vf_coef": (0.0, math.inf, True, False),
+            "max_grad_norm": (0.0, math.inf, False, False),
+            "identity_coef": (0.0, math.inf, True, False),
+        }
+        for key, (low, high, low_in, high_in) in ranges.items():
+            value = getattr(self.ppo, key)
+            real = isinstance(value, int | float) and not isinstance(value, bool)
+            inside = real and (value >= low if low_in else value > low)
+            inside = inside and (value <= high if high_in else value < high)
+            if not inside:
+                span = f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+                raise ConfigError(f"sr.ppo.{key}={value!r} is invalid; valid range: {span}")
 
     @property
     def tag(self) -> str:
@@ -153,6 +184,31 @@ class SelfReference:
     def uses_ids(self) -> bool:
         """Whether transitions carry key ids (all modes but `noise`)."""
         return self.cfg.mode != "noise"
+
+    def extra_specs(self) -> dict[str, tuple[tuple[int, ...], Any]]:
+        """What each replay row stores for SR (`transition_extras`): the key ids, and with
+        `sr.requery` what re-running the act-time search needs: where the row's episode begins
+        in the memory (so that it stays unretrievable to its own rows) and whether the episode
+        queried with the module (the half-episode rule)."""
+        if not self.uses_ids:
+            return {}
+        specs: dict[str, tuple[tuple[int, ...], Any]] = {"sr_keys": ((self.k,), np.int32)}
+        if self.cfg.requery:
+            specs["sr_episode_first"] = ((1,), np.int64)
+            specs["sr_learned"] = ((1,), np.float32)
+        return specs
+
+    def transition_extras(self, ids: np.ndarray | None) -> dict[str, np.ndarray]:
+        """`extra_specs`' values for the current step, given its retrieved key ids."""
+        if ids is None:
+            return {}
+        extras = {"sr_keys": ids}
+        if self.cfg.requery:
+            # Episodes are appended when they end, so the current one's states will get the
+            # ids from the memory's present total onwards.
+            extras["sr_episode_first"] = np.array([self.memory.total], np.int64)
+            extras["sr_learned"] = np.array([float(self.query_episode)], np.float32)
+        return extras
 
     def set_reward_fn(self, fn: Callable[[Batch], Tensor] | None) -> None:
         if self.query is not None:
@@ -238,18 +294,27 @@ class SelfReference:
         assert ids is not None
         return self.memory.trajectories_t(ids)
 
-    def requery(self, obs: Tensor, skill: Tensor | None) -> Tensor:
-        """`sr.requery`: search again for minibatch states with today's query module."""
+    def requery(self, obs: Tensor, skill: Tensor | None, extras: Mapping[str, Tensor]) -> Tensor:
+        """`sr.requery`: the act-time search run again for minibatch states, against today's
+        memory and with today's query module. As at act time, a row's own episode is not
+        retrievable (by now it may have been appended: its states, the row's own included,
+        would otherwise be the best matches, and their trajectories the row's future), and rows
+        of episodes that queried with the state itself (pretraining's other half) do so again.
+        `extras`: the rows' stored `extra_specs` (key ids, episode start, learned flag)."""
         n = obs.shape[0]
+        first = extras["sr_episode_first"].reshape(-1).cpu().numpy()
+        exclude = self.memory.episode_range(first)
         if self.cfg.mode == "random":
-            ids = self.memory.random_ids(n, self.k, self.rng)
+            ids = self.memory.random_ids(n, self.k, self.rng, exclude)
         else:
             query = obs
             if self.query is not None:
                 x = obs if skill is None else torch.cat([obs, skill], dim=-1)
                 with torch.no_grad():
-                    query = self.query.policy.dist(x).sample()
-            ids, _ = self.memory.search(query.cpu().numpy(), self.k)
+                    sampled = self.query.policy.dist(x).sample()
+                learned = extras["sr_learned"].reshape(-1, 1).to(obs.device) > 0.5
+                query = torch.where(learned, sampled, obs)
+            ids, _ = self.memory.search(query.cpu().numpy(), self.k, exclude)
         return torch.as_tensor(ids, device=self.device)
 
     # ----------------------------------------------------------------------------- snapshots

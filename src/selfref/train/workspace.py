@@ -269,8 +269,8 @@ class Workspace:
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
-        if self.sr is not None and self.sr.uses_ids:
-            extra_specs["sr_keys"] = ((self.sr_cfg.k,), np.int32)  # ids < 2^31 states
+        if self.sr is not None:
+            extra_specs.update(self.sr.extra_specs())  # key ids (< 2^31 states), …
         self.replay = ReplayBuffer(
             self.env.obs_dim,
             self.env.action_dim,
@@ -489,7 +489,7 @@ class Workspace:
             t0 = clock()
             if sr is not None:
                 ids, sr_metrics = sr.retrieve(time_step.observation, meta.get("skill"))
-                keys = {} if ids is None else {"sr_keys": ids}
+                keys = sr.transition_extras(ids)
                 self.logger.add_metrics(sr_metrics)
             action = agent.act(
                 time_step.observation, meta, c.global_step, False, sr_keys=keys.get("sr_keys")
@@ -537,7 +537,7 @@ class Workspace:
             if time_step.last():
                 if sr is not None:  # the final state's references (for n-step targets)
                     ids, _ = sr.retrieve(time_step.observation, meta.get("skill"), record=False)
-                    keys = {} if ids is None else {"sr_keys": ids}
+                    keys = sr.transition_extras(ids)
                     self.logger.add_metrics(sr.end_episode())
                 replay.end_episode(time_step.observation, **meta, **keys)
                 if method is not None:
