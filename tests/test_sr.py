@@ -370,17 +370,18 @@ def drive_and_check_gathering(mode: str, archive: int | None = None) -> tuple[in
 
 
 @pytest.mark.parametrize("mode", ["nn", "random"])
-def test_stored_ids_gather_the_act_time_references_after_the_replay_wraps(mode):
-    """The gathering itself (ids → rows → states, obs and next obs, across both rings), with an
-    archive that outlives every live replay row by a full episode (24 steps here)."""
-    bad, checked, unreadable = drive_and_check_gathering(mode, archive=30 + 100 + 4 + 25)
-    assert (bad, unreadable) == (0, 0), f"{bad} of {checked} sampled rows differ"
-
-
-@pytest.mark.parametrize("mode", ["nn", "random"])
 def test_stored_ids_stay_readable_with_the_workspace_archive(mode):
+    """The gathering itself (ids → rows → states, obs and next obs, across both rings) with the
+    archive `archive_size` gives the workspace (window 30 + replay 100 + D 4 + episode 24 + 1)."""
     bad, checked, unreadable = drive_and_check_gathering(mode)
     assert (bad, unreadable) == (0, 0), f"{bad} of {checked} sampled rows differ"
+
+
+def test_an_archive_of_only_window_plus_replay_loses_stored_ids_and_says_so():
+    """The negative control: without the episode's margin a live row's ids go stale, and the
+    gather refuses to read whatever state now sits in their rows."""
+    with pytest.raises(RuntimeError, match="the archive no longer holds"):
+        drive_and_check_gathering("nn", archive=30 + 100)
 
 
 # ----------------------------------------------------------------- 6. the half-episode rule
@@ -492,6 +493,74 @@ def test_query_act_samples_and_records_the_policys_gaussian():
     np.testing.assert_allclose(np.mean(queries, 0), mean, atol=4 * std.max() / np.sqrt(2000))
     np.testing.assert_allclose(np.std(queries, 0), std, rtol=0.1)
     np.testing.assert_array_equal(module.act(x, explore=False, record=False), mean)
+
+
+def _query_rollout(module: QueryModule, steps: int, rng: np.random.Generator):
+    """`steps` recorded query steps with random states and env rewards; returns the rewards
+    and next states as recorded."""
+    rewards, next_states = [], []
+    for t in range(steps):
+        s = rng.standard_normal(4).astype(np.float32)
+        s2 = rng.standard_normal(4).astype(np.float32)
+        module.act(s, explore=True, record=True)
+        r = float(rng.uniform(-1, 1))
+        module.record(s, rng.uniform(-1, 1, 2).astype(np.float32), s2, r, t == steps - 1)
+        rewards.append(r)
+        next_states.append(s2)
+    return np.array(rewards), np.stack(next_states)
+
+
+def test_the_query_modules_reward_is_the_main_agents():
+    """Finetuning (no reward function): PPO's reward is the env reward recorded each step.
+    Pretraining: the method's reward over the rollout, here a known function of the next state
+    (3·s'[0]); a rollout only partly filled (10 of 16 steps) uses its filled steps only."""
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    module = QueryModule(4, 4, CPU, PPOConfig(num_steps=16, num_minibatches=2, update_epochs=1))
+    env_rewards, _ = _query_rollout(module, 16, rng)  # full: it updated at the episode end
+    assert module.iteration == 1 and module.filled == 0
+    module = QueryModule(4, 4, CPU, PPOConfig(num_steps=16, num_minibatches=2, update_epochs=1))
+    env_rewards, _ = _query_rollout(module, 10, rng)
+    assert module.filled == 10
+    assert module.update(None)["sr/query_reward"] == pytest.approx(env_rewards.mean(), abs=1e-6)
+    module.buf["reward"][:] = 1e6  # stale rows beyond the filled ones must not count
+    module.reward_fn = lambda batch: 3.0 * batch.next_obs[:, 0]
+    _, next_states = _query_rollout(module, 10, rng)
+    module.buf["next_obs"][10:] = 1e6
+    metrics = module.update(None)
+    assert metrics["sr/query_reward"] == pytest.approx(3.0 * next_states[:, 0].mean(), abs=1e-5)
+    # CleanRL's reward normalisation saw the filled steps only: 10 per update, each return a
+    # discounted running sum of those rewards (an episode ended at each rollout's last step).
+    assert module._reward_var.count == pytest.approx(1e-4 + 20)
+    r = 3.0 * next_states[:, 0]
+    returns = [sum(0.99 ** (t - i) * r[i] for i in range(t + 1)) for t in range(10)]
+    assert module._reward_var.var < 10 * np.var(returns) + 1.0  # stale 1e6 rows would blow it up
+
+
+def test_the_workspace_gives_pretraining_the_intrinsic_reward_and_finetuning_the_task_reward(
+    tmp_path,
+):
+    from conftest import TINY, TINY_SR, compose_cfg
+
+    from selfref.replay import Batch
+    from selfref.train.workspace import Workspace
+
+    common = ["sr=on", f"root_dir={tmp_path}", *TINY, *TINY_SR]
+    pre = compose_cfg("pretrain", ["agent=rnd", "domain=point_mass_maze", *common])
+    ws = Workspace(pre, pre.run_dir)
+    ws._build()
+    g = torch.Generator().manual_seed(0)
+    batch = Batch(*(torch.randn(64, n, generator=g) for n in (4, 2, 1, 1, 4)))
+    method = ws.agent.method
+    before = [b.clone() for b in method.buffers()]
+    got = ws.sr.query.reward_fn(batch)
+    for b, was in zip(method.buffers(), before, strict=True):
+        torch.testing.assert_close(b, was)  # it leaves the method's running statistics …
+    torch.testing.assert_close(got, method.compute_reward(batch))  # … and is its reward
+    fin = compose_cfg("finetune", ["agent=ddpg", "task=point_mass_maze_reach_top_left", *common])
+    ws = Workspace(fin, fin.run_dir)
+    ws._build()
+    assert ws.sr.query.reward_fn is None  # so PPO uses the recorded task rewards (test above)
 
 
 def test_identity_loss_pulls_the_query_towards_the_state():

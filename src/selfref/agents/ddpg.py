@@ -2,7 +2,7 @@
 
 `DDPG.update` is the only place a critic or an actor is stepped. URL methods plug in through
 `selfref.agents.base.URLMethod` (their reward and their own update); extra conditioning (a skill
-vector now, the Self-Reference vector later) enters the networks as optional inputs, so neither
+vector, the Self-Reference vector) enters the networks as optional inputs, so neither
 the networks nor the update change when a method or an add-on is composed with them.
 """
 
@@ -80,7 +80,8 @@ class Actor(nn.Module):
 
     def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
         """The reference vector's contribution to policy[0]: (B, hidden), computed by the
-        aggregator without forming u (or u @ W itself in the `noise` ablation, where refs is u)."""
+        aggregator, without forming u where folding pays (large batches; `project_many`), or
+        u @ W itself in the `noise` ablation, where refs is u."""
         if refs is None or self.ref_weight is None:
             return None
         if self.aggregator is None:

@@ -35,7 +35,7 @@ def archive_size(window: int, replay_capacity: int, traj_len: int, max_episode_s
     starting at ids ≥ M − window − (D − 1); it can be sampled until `replay_capacity` − 1 more
     rows are written, during which the memory gains at most those rows plus the states of the
     row's own episode written before it (episodes are appended when they end): ≤ capacity +
-    episode length. Hence window + capacity + D + episode states (tested with both rings
+    episode length. Hence window + capacity + D + episode + 1 states (tested with both rings
     wrapping)."""
     return window + replay_capacity + traj_len + max_episode_steps + 1
 
@@ -96,7 +96,8 @@ class FaissBackend:
 
 class TorchBackend:
     """Matmul + `torch.topk` on `device`; on this project's 2-core CPU it answers one query over
-    100k keys ~2× faster than Faiss's flat scan (BLAS vs one thread; see docs/sr.md). The keys
+    100k keys 1.2× (24-d walker states) to 1.85× (78-d quadruped) faster than Faiss's flat scan
+    (BLAS on both cores vs one thread; see docs/sr.md). The keys
     are kept transposed, (dim, n): one query is then a row times a contiguous matrix, which
     BLAS runs ~1.8× faster here than against the transpose of row-major keys."""
 
@@ -346,7 +347,8 @@ class ReferenceMemory:
     # ---------------------------------------------------------------------------- checkpoints
     def state_dict(self, last: int | None = None) -> dict[str, Any]:
         """The latest `last` states (all archived ones by default) with their episode layout;
-        a snapshot passes `last=window`: what finetuning may retrieve."""
+        a snapshot passes `last=window + D − 1`: what finetuning may retrieve, with the
+        trajectories of the window's oldest keys."""
         n = min(self.total, self.capacity if last is None else last)
         ids = np.arange(self.total - n, self.total)
         rows = ids % self.capacity

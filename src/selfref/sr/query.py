@@ -195,8 +195,9 @@ class QueryModule:
         return {}
 
     # ------------------------------------------------------------------------------- learning
-    def _rewards(self) -> np.ndarray:
-        b = self.buf
+    def _rewards(self, n: int) -> np.ndarray:
+        """The rollout's first n (the filled) steps' rewards: stored, or the method's."""
+        b = {key: value[:n] for key, value in self.buf.items()}
         if self.reward_fn is None:
             return b["reward"].copy()
 
@@ -234,7 +235,7 @@ class QueryModule:
     def update(self, bootstrap_x: np.ndarray | None) -> dict[str, float]:
         cfg, b = self.cfg, self.buf
         n = self.filled
-        raw = self._rewards()
+        raw = self._rewards(n)
         rewards = self._normalise(raw) if cfg.norm_reward else raw
         if cfg.anneal_lr and self.num_iterations > 0:
             frac = max(1.0 - self.iteration / self.num_iterations, 1.0 / self.num_iterations)
