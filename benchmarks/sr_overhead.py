@@ -4,10 +4,12 @@
    gather + the actor's aggregator), for windows of 10k, 100k and 1M states, per backend;
 2. the SR overhead per DDPG+RND update (same batch, SR off vs on, interleaved repeats), and the
    matmul FLOPs SR adds to it (their ratio bounds the update's slowdown on a compute-bound CPU);
-3. memory with and without SR at replay capacity 1e6 (the arrays' sizes).
+3. memory with and without SR at replay capacity 1e6: the arrays' sizes, and the measured peak
+   resident memory of fresh processes holding them full.
 
     python benchmarks/sr_overhead.py                     # walker and quadruped, ~3 min
     python benchmarks/sr_overhead.py --domains walker --windows 100000
+    python benchmarks/sr_overhead.py --parts memory --out benchmarks/results/sr_memory.json
 
 End-to-end FPS ratios come from `benchmarks/train_speed.py --sr off on`.
 """
@@ -186,6 +188,55 @@ def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
     }
 
 
+def _peak_rss_mb(domain: str, capacity: int, sr: bool, buffers: bool) -> float:
+    """Peak resident memory (MB) of a fresh process holding an RND agent and, with `buffers`,
+    a full replay of `capacity` rows (every page written) plus, with SR, its key ids, its
+    memory's archive and its 100k-state search index."""
+    import resource
+
+    obs_dim, act_dim, device = OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu")
+    cfg = SRConfig(enabled=sr)
+    archive = cfg.window + capacity + cfg.D
+    agent = make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg if sr else None, archive)
+    if buffers:
+        specs = {"sr_keys": ((cfg.k,), np.int32)} if sr else {}
+        replay = ReplayBuffer(obs_dim, act_dim, capacity, extra_specs=specs)
+        arrays = [replay.obs, replay.action, replay.reward, replay.discount, replay.episode]
+        for a in arrays + list(replay.extras.values()):
+            a.fill(1)
+        if sr:
+            assert agent.sr is not None
+            mem = agent.sr.memory
+            fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
+            for a in (mem.states, mem.traj_start, mem.episode_last):
+                a.fill(1)
+    # VmHWM: this process image's peak. (ru_maxrss would also count the parent's memory at
+    # the fork that started this process: Linux carries it over the exec.)
+    status = Path("/proc/self/status")
+    if status.exists():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
+
+
+def peak_memory(domain: str, capacity: int) -> dict[str, float]:
+    """Measured peak RSS with and without SR at replay `capacity`, each in a fresh process,
+    minus that of a process with the same agent and no buffers (torch, the networks)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    peaks = {}
+    for name, sr, buffers in (("base", False, False), ("off", False, True), ("on", True, True)):
+        with ctx.Pool(1) as pool:
+            peaks[name] = pool.apply(_peak_rss_mb, (domain, capacity, sr, buffers))
+    return {
+        "peak_rss_base_mb": peaks["base"],
+        "peak_rss_sr_off_mb": peaks["off"] - peaks["base"],
+        "peak_rss_sr_on_mb": peaks["on"] - peaks["base"],
+    }
+
+
 def main() -> None:
     flush_denormals()  # as `selfref` does, before torch starts its worker threads
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -195,6 +246,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=300, help="act-time samples")
     parser.add_argument("--updates", type=int, default=30, help="timed updates per variant")
     parser.add_argument("--capacity", type=int, default=1_000_000)
+    parts = ["act", "update", "memory"]
+    parser.add_argument("--parts", nargs="+", choices=parts, default=parts)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sr_overhead.json"))
     args = parser.parse_args()
 
@@ -208,21 +261,25 @@ def main() -> None:
         "memory": [],
     }
     for domain in args.domains:
-        plain = act_plain_ms(domain, args.repeats)
-        for window in args.windows:
-            for backend in args.backends:
-                row = {"domain": domain, "window": window, "backend": backend}
-                row |= act_latency(domain, window, backend, args.repeats)
-                row["act_no_sr_ms"] = plain
-                print(row, flush=True)
-                result["act"].append(row)
-        row = {"domain": domain, **update_overhead(domain, args.updates)}
-        print(row, flush=True)
-        result["update"].append(row)
-        row = {"domain": domain, "capacity": args.capacity}
-        row |= memory_footprint(domain, args.capacity)
-        print(row, flush=True)
-        result["memory"].append(row)
+        if "act" in args.parts:
+            plain = act_plain_ms(domain, args.repeats)
+            for window in args.windows:
+                for backend in args.backends:
+                    row = {"domain": domain, "window": window, "backend": backend}
+                    row |= act_latency(domain, window, backend, args.repeats)
+                    row["act_no_sr_ms"] = plain
+                    print(row, flush=True)
+                    result["act"].append(row)
+        if "update" in args.parts:
+            row = {"domain": domain, **update_overhead(domain, args.updates)}
+            print(row, flush=True)
+            result["update"].append(row)
+        if "memory" in args.parts:
+            row = {"domain": domain, "capacity": args.capacity}
+            row |= memory_footprint(domain, args.capacity)
+            row |= peak_memory(domain, args.capacity)
+            print(row, flush=True)
+            result["memory"].append(row)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"written: {args.out}")
