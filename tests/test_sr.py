@@ -98,7 +98,7 @@ def test_backends_match_brute_force_cosine_search_incl_eviction(backend):
         want = brute_knn(all_states[lo:], lo, queries, min(k, total - lo))
         for row, expected in zip(ids, want, strict=True):
             assert set(row[row >= 0].tolist()) == expected
-        # One query at a time, as at act time (the torch backend splits its scan in halves).
+        # One query at a time, as at act time (the torch backend's chunked top-k path).
         for query, expected in zip(queries, want, strict=True):
             row = mem.search(query[None], k)[0][0]
             assert set(row[row >= 0].tolist()) == expected
@@ -112,13 +112,44 @@ def test_backends_match_brute_force_cosine_search_incl_eviction(backend):
     assert len(all_states) > 2 * window  # eviction happened several times
 
 
-@pytest.mark.parametrize("n", [40, 41, 1001])
-def test_split_top_k_equals_topk(n):
+@pytest.mark.parametrize("backend", ["faiss", "torch"])
+def test_one_query_over_a_large_window_matches_brute_force(backend):
+    """Act-time searches (one query) over a window large enough for the torch backend's
+    chunked top-k, after evictions."""
+    rng = np.random.default_rng(9)
+    mem = ReferenceMemory(8, window=5000, archive=9000, traj_len=3, backend=backend)
+    states = rng.standard_normal((7007, 8)).astype(np.float32)
+    for start in range(0, len(states), 1001):
+        mem.add_episode(states[start : start + 1001])
+    lo = len(states) - 5000
+    for query in rng.standard_normal((20, 8)).astype(np.float32):
+        ids, _ = mem.search(query[None], 10)
+        assert set(ids[0].tolist()) == brute_knn(states[lo:], lo, query[None], 10)[0]
+
+
+@pytest.mark.parametrize("n", [40, 1001, 1024, 100_003])
+def test_top_k_equals_a_full_sort(n):
+    """Against sorting the whole row: short rows (plain topk), rows just over the chunked
+    path's threshold, with and without a tail chunk, and a window-sized row."""
     scores = torch.randn(1, n, generator=torch.Generator().manual_seed(n))
     got_v, got_i = top_k(scores, 10)
     want = torch.sort(scores[0], descending=True)
     torch.testing.assert_close(got_v[0], want.values[:10])
     assert got_i[0].tolist() == want.indices[:10].tolist()
+
+
+def test_top_k_when_the_best_share_one_chunk_or_tie():
+    """All of the k best inside one chunk (the threshold comes from other chunks' maxima), and
+    many scores equal to the k-th best: the values are still exactly the sorted row's."""
+    g = torch.Generator().manual_seed(0)
+    scores = torch.rand(1, 4096, generator=g)
+    scores[0, 100:110] += 5.0  # one chunk of 16 holds the ten best
+    _, got_i = top_k(scores, 10, chunks=256)
+    assert sorted(got_i[0].tolist()) == list(range(100, 110))
+    ties = torch.zeros(1, 4096)
+    ties[0, ::7] = 1.0  # 586 tied maxima
+    got_v, got_i = top_k(ties, 10, chunks=256)
+    assert got_v[0].tolist() == [1.0] * 10 and all(i % 7 == 0 for i in got_i[0].tolist())
 
 
 @pytest.mark.parametrize("backend", ["faiss", "torch"])

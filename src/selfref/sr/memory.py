@@ -125,22 +125,25 @@ class TorchBackend:
         return scores.cpu().numpy(), pos.cpu().numpy()
 
 
-def top_k(scores: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """`torch.topk(scores, k, dim=1)`, with a single row split in two halves first: topk runs
-    rows in parallel but each row on one thread, so one query's scan over the window would
-    leave the second core idle. The best k overall are among the two halves' best k."""
+def top_k(scores: Tensor, k: int, chunks: int = 256) -> tuple[Tensor, Tensor]:
+    """`torch.topk(scores, k, dim=1)`, exact, for one long row (one query against the window)
+    without a selection over the whole row: the k-th largest of the row's chunk maxima, t, has
+    at least k elements at or above it (k chunks' maxima), so the row's k best are all ≥ t and
+    only those candidates are ranked. One `amax` pass and one `>=` pass, both vectorised,
+    replace topk's per-element selection (≈10% faster than topk on two halves, one per core,
+    right after the scan: `benchmarks/sr_overhead.py`)."""
     nq, n = scores.shape
-    if nq > 1 or n < 4 * k:
+    if nq > 1 or n < 4 * chunks or k > chunks:
         return torch.topk(scores, k, dim=1)
-    half = n // 2
-    values, pos = torch.topk(scores[:, : 2 * half].view(2, half), k, dim=1)
-    pos = pos + torch.tensor([[0], [half]], device=scores.device)
-    values, pos = values.view(1, -1), pos.view(1, -1)
-    if n % 2:  # the odd one out is a candidate too
-        values = torch.cat([values, scores[:, -1:]], dim=1)
-        pos = torch.cat([pos, pos.new_full((1, 1), n - 1)], dim=1)
-    best, j = torch.topk(values, k, dim=1)
-    return best, pos.gather(1, j)
+    row = scores[0]
+    size = n // chunks
+    maxima = row[: size * chunks].view(chunks, size).amax(dim=1)
+    if n % chunks:  # the tail is one more chunk
+        maxima = torch.cat([maxima, row[size * chunks :].amax().view(1)])
+    threshold = torch.topk(maxima, k).values[-1]
+    candidates = (row >= threshold).nonzero().squeeze(1)
+    best, j = torch.topk(row[candidates], k)
+    return best.view(1, k), candidates[j].view(1, k)
 
 
 def make_backend(name: str, dim: int, device: torch.device) -> SearchBackend:
