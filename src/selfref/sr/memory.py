@@ -130,8 +130,8 @@ def top_k(scores: Tensor, k: int, chunks: int = 256) -> tuple[Tensor, Tensor]:
     without a selection over the whole row: the k-th largest of the row's chunk maxima, t, has
     at least k elements at or above it (k chunks' maxima), so the row's k best are all ≥ t and
     only those candidates are ranked. One `amax` pass and one `>=` pass, both vectorised,
-    replace topk's per-element selection (≈10% faster than topk on two halves, one per core,
-    right after the scan: `benchmarks/sr_overhead.py`)."""
+    replace topk's per-element selection (measured 5–8% faster on 100k scores just after the
+    scan than topk over two halves, one per core)."""
     nq, n = scores.shape
     if nq > 1 or n < 4 * chunks or k > chunks:
         return torch.topk(scores, k, dim=1)
