@@ -30,6 +30,7 @@ import torch
 from selfref.agents import make_agent
 from selfref.replay import ReplayBuffer
 from selfref.sr import SRConfig
+from selfref.sr.memory import archive_size
 from selfref.utils import flush_denormals
 
 OBS_DIM = {"walker": 24, "quadruped": 78}
@@ -171,7 +172,15 @@ def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
     keys = replay.extras["sr_keys"].nbytes
     del replay
     agent = make_agent(
-        "rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg, cfg.window + capacity + cfg.D
+        "rnd",
+        obs_dim,
+        act_dim,
+        device,
+        DDPG,
+        {},
+        0,
+        cfg,
+        archive_size(cfg.window, capacity, cfg.D, EPISODE - 1),
     )
     assert agent.sr is not None
     mem = agent.sr.memory
@@ -196,7 +205,7 @@ def _peak_rss_mb(domain: str, capacity: int, sr: bool, buffers: bool) -> float:
 
     obs_dim, act_dim, device = OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu")
     cfg = SRConfig(enabled=sr)
-    archive = cfg.window + capacity + cfg.D
+    archive = archive_size(cfg.window, capacity, cfg.D, EPISODE - 1)  # as the workspace sizes it
     agent = make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg if sr else None, archive)
     if buffers:
         specs = {"sr_keys": ((cfg.k,), np.int32)} if sr else {}

@@ -154,13 +154,14 @@ def test_demo_help_prints_usage_and_runs_nothing(capsys, tmp_path, monkeypatch):
     ("arg", "message"),
     [
         ("--frames", "takes key=value overrides, not '--frames'"),
-        ("sr.k=0", "sr.k=0 is invalid; valid values: integers >= 1"),  # only the SR runs use sr
+        ("sr.k=0", "sr.k=0 is invalid; valid values: integers >= 1"),
         ("nosuchkey=1", "bad demo override: Could not override 'nosuchkey'"),
+        ("root_dir=${nope}", "bad demo override: Interpolation key 'nope' not found"),
     ],
 )
-def test_demo_checks_every_run_before_the_first_starts(arg, message, capsys, tmp_path):
+def test_demo_refuses_bad_arguments_before_running_anything(arg, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
-        main(["demo", f"root_dir={tmp_path}", arg])
+        main(["demo", f"root_dir={tmp_path}", arg])  # a later root_dir= overrides this one
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, err

@@ -125,6 +125,18 @@ def test_state_dict_round_trip_continues_identically():
     np.testing.assert_array_equal(a.obs, b.obs)
 
 
+def test_a_checkpoint_without_a_per_row_field_is_refused():
+    """A replay that stores a field per row (an SR setting's, say) cannot resume from a
+    checkpoint written without it: the rows would silently read zeros."""
+    from selfref.errors import ConfigError
+
+    a = make(capacity=50)
+    fill(a, 0, [1.0, 2.0])
+    b = ReplayBuffer(2, 1, capacity=50, nstep=3, extra_specs={"sr_learned": ((1,), np.uint8)})
+    with pytest.raises(ConfigError, match="has no sr_learned per row"):
+        b.load_state_dict(a.state_dict())
+
+
 def test_seeded_sampling_is_deterministic():
     def draw(seed: int) -> np.ndarray:
         buf = ReplayBuffer(2, 1, capacity=100, nstep=3, seed=seed)

@@ -150,6 +150,12 @@ def test_top_k_when_the_best_share_one_chunk_or_tie():
     ties[0, ::7] = 1.0  # 586 tied maxima
     got_v, got_i = top_k(ties, 10, chunks=256)
     assert got_v[0].tolist() == [1.0] * 10 and all(i % 7 == 0 for i in got_i[0].tolist())
+    # NaNs (a diverged query) rank first, as in torch.topk, instead of failing the search.
+    scores[0, 3000] = float("nan")
+    got_v, got_i = top_k(scores, 10, chunks=256)
+    assert got_i[0].tolist() == torch.topk(scores, 10).indices[0].tolist()  # NaN, then 9 best
+    assert got_i[0, 0] == 3000
+    assert torch.isnan(top_k(torch.full((1, 4096), float("nan")), 10)[0]).all()
 
 
 @pytest.mark.parametrize("backend", ["faiss", "torch"])
@@ -551,10 +557,12 @@ def test_the_query_modules_reward_is_the_main_agents():
     env_rewards, _ = _query_rollout(module, 16, rng)  # full: it updated at the episode end
     assert module.iteration == 1 and module.filled == 0
     module = QueryModule(4, 4, CPU, PPOConfig(num_steps=16, num_minibatches=2, update_epochs=1))
+    module.buf["reward"][:] = 1e6  # stale rows beyond the filled ones must not count
     env_rewards, _ = _query_rollout(module, 10, rng)
     assert module.filled == 10
     assert module.update(None)["sr/query_reward"] == pytest.approx(env_rewards.mean(), abs=1e-6)
-    module.buf["reward"][:] = 1e6  # stale rows beyond the filled ones must not count
+    assert module._reward_var.count == pytest.approx(1e-4 + 10)
+    assert module._reward_var.var < 100.0  # rewards in [−1, 1]: 1e6 rows would blow it up
     module.reward_fn = lambda batch: 3.0 * batch.next_obs[:, 0]
     _, next_states = _query_rollout(module, 10, rng)
     module.buf["next_obs"][10:] = 1e6
@@ -969,7 +977,7 @@ def test_search_with_excluded_ranges_equals_brute_force(backend):
     for n in (13, 20, 9, 17):  # 59 states: the window has evicted the oldest
         mem.add_episode(rng.standard_normal((n, 6)).astype(np.float32))
     queries = rng.standard_normal((5, 6)).astype(np.float32)
-    exclude = np.array([[13, 32], [42, 58], [0, -1], [9, 58], [33, 41]])  # the last: empty
+    exclude = np.array([[13, 32], [42, 58], [0, -1], [9, 58], [33, 41]])  # the third: empty
     ids, _ = mem.search(queries, 4, exclude)
     for row, want in zip(ids, _brute_force_ids(mem, queries, 4, exclude), strict=True):
         assert set(row[row >= 0].tolist()) == want

@@ -17,6 +17,7 @@ from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.errors import HydraException
+from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from selfref.cli import CONFIG_PATH
@@ -37,16 +38,27 @@ DEMO_OVERRIDES = [
 OWN_KEYS = ("agent", "sr", "domain", "task", "snapshot_ts", "snapshots", "num_train_frames")
 
 
-def _workspace(config: str, overrides: list[str]) -> Workspace:
-    """The run's workspace (validated, nothing built or written yet); a bad override is a
-    one-line ConfigError, as on the `selfref pretrain/finetune` command line."""
+def _compose(config: str, overrides: list[str]) -> DictConfig:
+    """The run's config; a bad override is a one-line ConfigError, as on the `selfref
+    pretrain/finetune` command line."""
     try:
         with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
-            cfg = compose(config_name=config, overrides=overrides)
+            return compose(config_name=config, overrides=overrides)
     except (HydraException, OmegaConfBaseException) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"bad demo override: {first}") from None
-    return Workspace(cfg, cfg.run_dir)
+        raise _bad_override(exc) from None
+
+
+def _workspace(cfg: DictConfig) -> Workspace:
+    """The run's workspace: its config checked, nothing built or written yet."""
+    try:
+        return Workspace(cfg, cfg.run_dir)
+    except OmegaConfBaseException as exc:  # e.g. an interpolation that does not resolve
+        raise _bad_override(exc) from None
+
+
+def _bad_override(exc: Exception) -> ConfigError:
+    text = str(exc).strip()
+    return ConfigError(f"bad demo override: {text.splitlines()[0] if text else type(exc).__name__}")
 
 
 def _label(sr: bool) -> str:
@@ -95,14 +107,15 @@ def run_demo(
         ]
         for sr in (False, True)
     }
-    # Every run's config is checked before the first one starts: a bad override fails in a
-    # second, not after minutes of pretraining. (A finetune's workspace needs its snapshot, so
-    # it is built when its turn comes; the overrides it shares are checked by the pretraining
-    # runs' workspaces.)
-    pretrained = {sr: _workspace("pretrain", o) for sr, o in pretrain_overrides.items()}
-    for sr, ws in pretrained.items():
+    # Before anything runs, every run's config is composed and the pretraining runs' workspaces
+    # check theirs (the values the finetunes share with them included): a bad override fails in
+    # a second, not after minutes of pretraining. A finetune's workspace needs its snapshot, so
+    # it is built when its turn comes.
+    finetune_cfgs = {sr: _compose("finetune", o) for sr, o in finetune_overrides.items()}
+    pretrained = {sr: _workspace(_compose("pretrain", o)) for sr, o in pretrain_overrides.items()}
+    for i, (sr, ws) in enumerate(pretrained.items(), 1):
         print(
-            f"selfref demo: {int(sr) + 1}/{steps} pretraining {_label(sr)} on {DOMAIN} "
+            f"selfref demo: {i}/{steps} pretraining {_label(sr)} on {DOMAIN} "
             f"({pretrain_frames:,} reward-free frames)",
             flush=True,
         )
@@ -114,7 +127,7 @@ def run_demo(
             f"({finetune_frames:,} frames)",
             flush=True,
         )
-        ws = _workspace("finetune", finetune_overrides[sr])
+        ws = _workspace(finetune_cfgs[sr])
         finetuned[sr] = {"result": ws.run(), "run_dir": str(ws.run_dir)}
 
     print(f"selfref demo: {steps}/{steps} report and maze figures", flush=True)

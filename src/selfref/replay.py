@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from selfref.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class Batch:
@@ -188,6 +190,13 @@ class ReplayBuffer:
         n = state["size"]
         if n > self.capacity:
             raise ValueError(f"checkpointed replay holds {n} rows > capacity {self.capacity}")
+        saved = {k.removeprefix("extra/") for k in state["arrays"] if k.startswith("extra/")}
+        missing = sorted(set(self.extras) - saved)
+        if missing:
+            raise ConfigError(
+                f"the checkpointed replay has no {', '.join(missing)} per row (written by an older "
+                "version or another configuration); start the run afresh in a new directory"
+            )
         for k, v in state["arrays"].items():
             target = self.extras[k.split("/", 1)[1]] if k.startswith("extra/") else getattr(self, k)
             target[:n] = v.numpy()

@@ -79,9 +79,9 @@ class Actor(nn.Module):
         self.aggregator = aggregator  # after weight_init: it keeps its own initialisation
 
     def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
-        """The reference vector's contribution to policy[0]: (B, hidden), computed by the
-        aggregator, without forming u where folding pays (large batches; `project_many`), or
-        u @ W itself in the `noise` ablation, where refs is u."""
+        """The reference vector's contribution to policy[0], u @ W: (B, hidden). The aggregator
+        computes it without forming u where folding pays (large batches; `project_many`). In
+        the `noise` ablation refs is u itself."""
         if refs is None or self.ref_weight is None:
             return None
         if self.aggregator is None:

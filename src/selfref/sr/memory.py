@@ -141,7 +141,8 @@ def top_k(scores: Tensor, k: int, chunks: int = 256) -> tuple[Tensor, Tensor]:
     if n % chunks:  # the tail is one more chunk
         maxima = torch.cat([maxima, row[size * chunks :].amax().view(1)])
     threshold = torch.topk(maxima, k).values[-1]
-    candidates = (row >= threshold).nonzero().squeeze(1)
+    # NaNs rank above everything in topk (a chunk holding one has a NaN maximum): keep them too.
+    candidates = ((row >= threshold) | row.isnan()).nonzero().squeeze(1)
     best, j = torch.topk(row[candidates], k)
     return best.view(1, k), candidates[j].view(1, k)
 
@@ -265,7 +266,9 @@ class ReferenceMemory:
             ids = np.where(pos >= 0, pos + self.oldest_searchable, -1)
             return ids.astype(np.int64), scores
         first, last = exclude[:, :1], exclude[:, 1:]
-        wide = int(np.clip(last - first + 1, 0, None).max(initial=0))
+        # Only the excluded ids inside the window can take a place among the best.
+        inside = np.minimum(last, self.total - 1) - np.maximum(first, self.oldest_searchable) + 1
+        wide = int(np.clip(inside, 0, None).max(initial=0))
         ids, scores = self.search(queries, min(k + wide, max(self.searchable, k)))
         keep = (ids >= 0) & ~((ids >= first) & (ids <= last))
         order = np.argsort(~keep, axis=1, kind="stable")[:, :k]  # kept ones first, by score

@@ -73,7 +73,11 @@ class SRConfig:
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"sr.{key}={value!r} is invalid; valid values: integers >= 1")
-        if not isinstance(self.window, int) or self.window < self.k * self.D:
+        if (
+            not isinstance(self.window, int)
+            or isinstance(self.window, bool)
+            or (self.window < self.k * self.D)
+        ):
             raise ConfigError(
                 f"sr.window={self.window!r} is invalid; valid values: integers >= "
                 f"sr.k * sr.D = {self.k * self.D}"
@@ -115,7 +119,7 @@ class SRConfig:
             "clip_coef": (0.0, math.inf, False, False),
             "ent_coef": (0.0, math.inf, True, False),
             "vf_coef": (0.0, math.inf, True, False),
-            "max_grad_norm": (0.0, math.inf, False, False),
+            "max_grad_norm": (0.0, math.inf, False, True),  # inf: no clipping
             "identity_coef": (0.0, math.inf, True, False),
         }
         for key, (low, high, low_in, high_in) in ranges.items():
@@ -194,8 +198,8 @@ class SelfReference:
             return {}
         specs: dict[str, tuple[tuple[int, ...], Any]] = {"sr_keys": ((self.k,), np.int32)}
         if self.cfg.requery:
-            specs["sr_episode_first"] = ((1,), np.int64)
-            specs["sr_learned"] = ((1,), np.float32)
+            specs["sr_episode_first"] = ((1,), np.int32)  # an id, < 2^31 like the keys
+            specs["sr_learned"] = ((1,), np.uint8)
         return specs
 
     def transition_extras(self, ids: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -206,8 +210,8 @@ class SelfReference:
         if self.cfg.requery:
             # Episodes are appended when they end, so the current one's states will get the
             # ids from the memory's present total onwards.
-            extras["sr_episode_first"] = np.array([self.memory.total], np.int64)
-            extras["sr_learned"] = np.array([float(self.query_episode)], np.float32)
+            extras["sr_episode_first"] = np.array([self.memory.total], np.int32)
+            extras["sr_learned"] = np.array([self.query_episode], np.uint8)
         return extras
 
     def set_reward_fn(self, fn: Callable[[Batch], Tensor] | None) -> None:
@@ -302,7 +306,7 @@ class SelfReference:
         of episodes that queried with the state itself (pretraining's other half) do so again.
         `extras`: the rows' stored `extra_specs` (key ids, episode start, learned flag)."""
         n = obs.shape[0]
-        first = extras["sr_episode_first"].reshape(-1).cpu().numpy()
+        first = extras["sr_episode_first"].reshape(-1).cpu().numpy().astype(np.int64)
         exclude = self.memory.episode_range(first)
         if self.cfg.mode == "random":
             ids = self.memory.random_ids(n, self.k, self.rng, exclude)
@@ -312,7 +316,7 @@ class SelfReference:
                 x = obs if skill is None else torch.cat([obs, skill], dim=-1)
                 with torch.no_grad():
                     sampled = self.query.policy.dist(x).sample()
-                learned = extras["sr_learned"].reshape(-1, 1).to(obs.device) > 0.5
+                learned = extras["sr_learned"].reshape(-1, 1).to(obs.device).bool()
                 query = torch.where(learned, sampled, obs)
             ids, _ = self.memory.search(query.cpu().numpy(), self.k, exclude)
         return torch.as_tensor(ids, device=self.device)
