@@ -10,6 +10,7 @@
     python benchmarks/sr_overhead.py                     # walker and quadruped, ~3 min
     python benchmarks/sr_overhead.py --domains walker --windows 100000
     python benchmarks/sr_overhead.py --parts memory --out benchmarks/results/sr_memory.json
+    python benchmarks/sr_overhead.py --parts requery --out benchmarks/results/sr_requery.json
 
 End-to-end FPS ratios come from `benchmarks/train_speed.py --sr off on`.
 """
@@ -197,6 +198,31 @@ def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
     }
 
 
+def requery_ms(domain: str, repeats: int = 5) -> dict[str, float]:
+    """`sr.requery`: one minibatch (512 rows, `nn` queries) searched again over a full 100k
+    window, each row excluding its own episode (k + one episode of candidates, then filtered)."""
+    obs_dim, device = OBS_DIM[domain], torch.device("cpu")
+    cfg = SRConfig(enabled=True, mode="nn", requery=True)
+    agent = make_agent("rnd", obs_dim, ACTION_DIM[domain], device, DDPG, {}, 0, cfg, 200_000)
+    sr = agent.sr
+    assert sr is not None
+    rng = np.random.default_rng(0)
+    fill_memory(sr, cfg.window, obs_dim, rng)
+    starts = np.arange(sr.memory.oldest_searchable, sr.memory.total, EPISODE)
+    extras = {
+        "sr_episode_first": torch.as_tensor(rng.choice(starts, (512, 1)).astype(np.int32)),
+        "sr_learned": torch.zeros(512, 1, dtype=torch.uint8),
+    }
+    obs = torch.as_tensor(rng.standard_normal((512, obs_dim), np.float32))
+    sr.requery(obs, None, extras)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sr.requery(obs, None, extras)
+        times.append(time.perf_counter() - t0)
+    return {"requery_512_ms": 1e3 * float(np.median(times))}
+
+
 def _peak_rss_mb(domain: str, capacity: int, sr: bool, buffers: bool) -> float:
     """Peak resident memory (MB) of a fresh process holding an RND agent and, with `buffers`,
     a full replay of `capacity` rows (every page written) plus, with SR, its key ids, its
@@ -256,7 +282,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=30, help="timed updates per variant")
     parser.add_argument("--capacity", type=int, default=1_000_000)
     parts = ["act", "update", "memory"]
-    parser.add_argument("--parts", nargs="+", choices=parts, default=parts)
+    parser.add_argument("--parts", nargs="+", choices=[*parts, "requery"], default=parts)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/sr_overhead.json"))
     args = parser.parse_args()
 
@@ -283,6 +309,10 @@ def main() -> None:
             row = {"domain": domain, **update_overhead(domain, args.updates)}
             print(row, flush=True)
             result["update"].append(row)
+        if "requery" in args.parts:
+            row = {"domain": domain, **requery_ms(domain)}
+            print(row, flush=True)
+            result.setdefault("requery", []).append(row)
         if "memory" in args.parts:
             row = {"domain": domain, "capacity": args.capacity}
             row |= memory_footprint(domain, args.capacity)
