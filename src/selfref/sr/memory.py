@@ -265,12 +265,10 @@ class ReferenceMemory:
             scores, pos = self.backend.search(normalise(np.atleast_2d(queries)), k)
             ids = np.where(pos >= 0, pos + self.oldest_searchable, -1)
             return ids.astype(np.int64), scores
-        first, last = exclude[:, :1], exclude[:, 1:]
-        # Only the excluded ids inside the window can take a place among the best.
-        inside = np.minimum(last, self.total - 1) - np.maximum(first, self.oldest_searchable) + 1
-        wide = int(np.clip(inside, 0, None).max(initial=0))
+        lo, hi = self._within_window(exclude)  # only these can take a place among the best
+        wide = int(np.clip(hi - lo + 1, 0, None).max(initial=0))
         ids, scores = self.search(queries, min(k + wide, max(self.searchable, k)))
-        keep = (ids >= 0) & ~((ids >= first) & (ids <= last))
+        keep = (ids >= 0) & ~((ids >= lo) & (ids <= hi))
         order = np.argsort(~keep, axis=1, kind="stable")[:, :k]  # kept ones first, by score
         ids, scores, keep = (np.take_along_axis(a, order, 1) for a in (ids, scores, keep))
         return np.where(keep, ids, -1), np.where(keep, scores, -np.inf).astype(np.float32)
@@ -285,15 +283,17 @@ class ReferenceMemory:
         ids = rng.integers(self.oldest_searchable, self.total, size=(n, k))
         if exclude is None:
             return ids
-        lo = np.maximum(exclude[:, :1], self.oldest_searchable)
-        hi = np.minimum(exclude[:, 1:], self.total - 1)
+        lo, hi = self._within_window(exclude)
         empty = (hi - lo + 1 >= self.searchable)[:, 0]  # the range covers the whole window
-        bad = (ids >= exclude[:, :1]) & (ids <= exclude[:, 1:]) & ~empty[:, None]
-        while bad.any():
-            ids[bad] = rng.integers(self.oldest_searchable, self.total, size=int(bad.sum()))
-            bad = (ids >= exclude[:, :1]) & (ids <= exclude[:, 1:]) & ~empty[:, None]
         ids[empty] = -1
+        while (bad := (ids >= lo) & (ids <= hi)).any():
+            ids[bad] = rng.integers(self.oldest_searchable, self.total, size=int(bad.sum()))
         return ids
+
+    def _within_window(self, exclude: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 2) excluded id ranges clipped to the window: columns lo, hi (empty if hi < lo)."""
+        lo = np.maximum(exclude[:, :1], self.oldest_searchable)
+        return lo, np.minimum(exclude[:, 1:], self.total - 1)
 
     def episode_range(self, first: np.ndarray) -> np.ndarray:
         """(n,) ids at which episodes begin (the memory's `total` when they started) → (n, 2)
