@@ -70,18 +70,10 @@ class SRConfig:
         if self.mode not in MODES:
             raise ConfigError(f"unknown sr.mode {self.mode!r}; valid choices: {', '.join(MODES)}")
         for key in ("k", "D", "ref_dim", "heads"):
-            value = getattr(self, key)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ConfigError(f"sr.{key}={value!r} is invalid; valid values: integers >= 1")
-        if (
-            not isinstance(self.window, int)
-            or isinstance(self.window, bool)
-            or (self.window < self.k * self.D)
-        ):
-            raise ConfigError(
-                f"sr.window={self.window!r} is invalid; valid values: integers >= "
-                f"sr.k * sr.D = {self.k * self.D}"
-            )
+            _integer_at_least(key, getattr(self, key), 1)
+        _integer_at_least(
+            "window", self.window, self.k * self.D, f"sr.k * sr.D = {self.k * self.D}"
+        )
         if self.ref_dim % self.heads:
             raise ConfigError(
                 f"sr.ref_dim={self.ref_dim} is not divisible by sr.heads={self.heads}; "
@@ -108,9 +100,7 @@ class SRConfig:
             if not isinstance(value, bool):
                 raise ConfigError(f"sr.{name}={value!r} is invalid; valid values: true, false")
         for key in ("num_steps", "num_minibatches", "update_epochs", "hidden_dim"):
-            value = getattr(self.ppo, key)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ConfigError(f"sr.ppo.{key}={value!r} is invalid; valid values: integers >= 1")
+            _integer_at_least(f"ppo.{key}", getattr(self.ppo, key), 1)
         # (low, high, low included, high included) for each real-valued PPO setting.
         ranges = {
             "lr": (0.0, math.inf, False, False),
@@ -154,6 +144,14 @@ class SRConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def _integer_at_least(name: str, value: Any, low: int, shown: str | None = None) -> None:
+    """Refuse `sr.<name>` unless it is an integer (not a bool) ≥ low (named `shown`)."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ConfigError(
+            f"sr.{name}={value!r} is invalid; valid values: integers >= {shown or low}"
+        )
 
 
 class SelfReference:
