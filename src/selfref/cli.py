@@ -19,7 +19,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from selfref.errors import ConfigError
-from selfref.utils import flush_denormals
+from selfref.utils import flush_denormals, keep_freed_memory
 
 CONFIG_PATH = str(Path(__file__).parent / "configs")
 
@@ -210,6 +210,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     command, rest = args[0], args[1:]
     flush_denormals()  # before torch starts its worker threads, which inherit it
+    keep_freed_memory()  # no page faults on re-allocated activations
     try:
         if command in TOOLS:
             TOOLS[command](rest)

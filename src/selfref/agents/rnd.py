@@ -50,9 +50,10 @@ class RND(URLMethod):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"predictor": self.opt}
 
-    def prediction_error(self, obs: Tensor, running: bool = False) -> Tensor:
-        """Mean squared error of the predictor on the standardised, clipped states: standardised
-        by the batch's own statistics (a replay batch, URLB), or by the running ones."""
+    def _embed(self, obs: Tensor, running: bool) -> tuple[Tensor, Tensor]:
+        """The predictor's and the frozen target's outputs on the standardised, clipped states:
+        standardised by the batch's own statistics (a replay batch, URLB), or by the running
+        ones."""
         bn = self.normalize
         if running:
             assert bn.running_mean is not None and bn.running_var is not None
@@ -62,22 +63,30 @@ class RND(URLMethod):
         x = x.clamp(-self.clip_val, self.clip_val)
         with torch.no_grad():
             target = self.target(x)
-        return (self.predictor(x) - target).square().mean(dim=-1, keepdim=True)
+        return self.predictor(x), target
+
+    def prediction_error(self, obs: Tensor, running: bool = False) -> Tensor:
+        """Mean squared error of the predictor per state, (B, 1)."""
+        prediction, target = self._embed(obs, running)
+        return (prediction - target).square().mean(dim=-1, keepdim=True)
 
     def update_and_reward(self, batch: Batch, step: int) -> tuple[Tensor, dict[str, float]]:
         """As URLB: the predictor is trained on the batch's states s, and the reward is their
         error over its running standard deviation (updated with this batch). By default one
         forward serves both, so the reward is the error just before this step's update; URLB
-        scores with a second pass after it (`reward_after_update=true`), one Adam step later."""
-        error = self.prediction_error(batch.obs)
-        loss = error.mean()
+        scores with a second pass after it (`reward_after_update=true`), one Adam step later.
+        The loss, the mean of the per-state errors (all have rep_dim terms), is `F.mse_loss`,
+        whose backward is one kernel instead of four."""
+        prediction, target = self._embed(batch.obs, running=False)
+        loss = F.mse_loss(prediction, target)
+        with torch.no_grad():
+            error = (prediction - target).square_().mean(dim=-1, keepdim=True)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
         if self.reward_after_update:
             with torch.no_grad():
                 error = self.prediction_error(batch.obs)
-        error = error.detach()
         self.error_rms.update(error)
         reward = self.scale * error / (self.error_rms.var.sqrt() + 1e-8)
         return reward, {

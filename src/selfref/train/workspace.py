@@ -34,6 +34,7 @@ from selfref.utils import (
     atomic_torch_save,
     atomic_write_text,
     flush_denormals,
+    keep_freed_memory,
     pick_device,
     set_seed,
 )
@@ -232,6 +233,7 @@ class Workspace:
         cfg = self.cfg
         set_seed(cfg.seed)
         flush_denormals()  # threads started before keep denormals: cli.main sets it first
+        keep_freed_memory()  # no page faults on re-allocated activations
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
         torch.set_float32_matmul_precision(cfg.matmul_precision)

@@ -1,0 +1,45 @@
+"""Process-level helpers in `selfref.utils`."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from selfref.utils import keep_freed_memory
+
+# Minor page faults per 1 MiB activation-sized tensor allocated, written and freed, in a fresh
+# process (this one's heap is the test runner's), after the first rounds have grown the heap.
+_FAULTS = """
+import resource, sys, torch
+from selfref.utils import keep_freed_memory
+if not keep_freed_memory():
+    sys.exit(3)
+x = torch.randn(512, 512)
+rounds = []
+for _ in range(5):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(50):
+        y = torch.relu(x)
+        del y
+    rounds.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50)
+print(min(rounds[2:]))
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="glibc's mallopt")
+def test_freed_activations_are_reused_without_page_faults() -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", _FAULTS], env=env, capture_output=True, text=True)
+    if out.returncode == 3:
+        pytest.skip("not glibc")
+    assert out.returncode == 0, out.stderr
+    # Returned to the kernel and mapped again, a 1 MiB buffer faults on each of its 256 pages.
+    assert float(out.stdout) < 8
+
+
+def test_a_users_own_malloc_settings_win(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
+    assert keep_freed_memory() is False
