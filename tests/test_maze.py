@@ -7,12 +7,14 @@ from __future__ import annotations
 import math
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 from conftest import TINY, TINY_SR
+from omegaconf import OmegaConf
 
 from selfref import envs, maze
 from selfref.replay import ReplayBuffer
@@ -320,6 +322,16 @@ def test_one_worker_runs_in_order_and_a_failure_starts_nothing_more(
         "pretrain sr=off seed=0",
         "pretrain sr=on seed=0",
     ]
+
+
+def test_configs_compose_from_several_threads_at_once() -> None:
+    """`--workers N` composes each run's config in its own thread; Hydra's compose API has one
+    global instance, which refuses a second initialisation while the first is open."""
+    overrides = maze.Plan(seeds=1).pretrain_overrides(True, 0)
+    want = OmegaConf.to_container(maze.compose("pretrain", overrides))
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        got = list(pool.map(lambda _: maze.compose("pretrain", overrides), range(8)))
+    assert all(OmegaConf.to_container(cfg) == want for cfg in got)
 
 
 # --------------------------------------------------------------------------- end to end

@@ -57,6 +57,11 @@ SIZES = {
         "ablation_hidden_pretrain": 10 * 1 * 3 * 8,
         "ablation_hidden_finetune": 10 * 1 * 12 * 8,
     },
+    "efficiency_quadruped": {
+        "efficiency_quadruped_pretrain": 1 * 2 * 1 * 3,
+        "efficiency_quadruped_finetune": 1 * 2 * 4 * 3,
+        "efficiency_quadruped_finetune_scratch": 1 * 2 * 4 * 3,
+    },
 }
 assert SIZES["main"] == {"main_pretrain": 480, "main_finetune": 1920}  # the paper's 1920
 
@@ -174,6 +179,19 @@ def test_ablation_runs_are_filed_by_their_setting(grids, root):
         for r in hidden.runs
         if r.phase == "finetune"
     )
+    _, efficiency = grids["efficiency_quadruped"]
+    assert all(rel(r, root).parts[0] == "efficiency_quadruped" for r in efficiency.runs)
+    finetunes = [r for r in efficiency.runs if r.phase == "finetune"]
+    assert {rel(r, root).parts[3:5] for r in finetunes} == {
+        ("rnd", "pt100000"), ("rnd_sr", "pt100000"), ("ddpg", "pt0"), ("ddpg_sr", "pt0")
+    }
+    assert all(
+        r.snapshot is not None
+        and r.snapshot.is_relative_to(root / "efficiency_quadruped/pretrain")
+        and r.snapshot.name == "snapshot_100000.pt"
+        for r in finetunes
+        if not r.stage.endswith("scratch")
+    )
 
 
 def test_ablations_reuse_the_main_grids_runs(grids):
@@ -187,6 +205,7 @@ def test_ablations_reuse_the_main_grids_runs(grids):
         "ablation_D": 3,
         "ablation_window": 3,
         "ablation_hidden": 0,
+        "efficiency_quadruped": 0,  # 100k-frame runs of their own
     }
     # ... as the same runs: their configs, composed by Hydra from either command, are equal.
     with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
@@ -540,8 +559,8 @@ def test_slurm_finetune_arrays_wait_on_the_job_writing_their_snapshot(tmp_path, 
         (
             ["nope"],
             "unknown experiment 'nope'; valid choices: ablation_D, ablation_budget, "
-            "ablation_hidden, ablation_k, ablation_mode, ablation_window, main "
-            "(or one stage of one, e.g. main_pretrain)",
+            "ablation_hidden, ablation_k, ablation_mode, ablation_window, efficiency_quadruped, "
+            "main (or one stage of one, e.g. main_pretrain)",
         ),
         (
             ["main", "--launcher", "cloud"],

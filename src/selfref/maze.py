@@ -23,6 +23,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -508,8 +509,13 @@ def plot_queries(trace: QueryTrace, path: Path, panels: int = 4) -> Path:
 
 
 # ----------------------------------------------------------------------------- the runs
+#: Hydra's compose API works on one global instance: `--workers N` composes from N threads.
+_COMPOSE_LOCK = threading.Lock()
+
+
 def compose(config: str, overrides: list[str]) -> DictConfig:
-    """The run's config exactly as `selfref <config>` would build it (same resolvers)."""
+    """The run's config exactly as `selfref <config>` would build it (same resolvers); safe to
+    call from several threads at once."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.errors import HydraException
@@ -518,7 +524,7 @@ def compose(config: str, overrides: list[str]) -> DictConfig:
     from selfref.cli import CONFIG_PATH
 
     try:
-        with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
+        with _COMPOSE_LOCK, initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
             return hydra_compose(config_name=config, overrides=overrides)
     except (HydraException, OmegaConfBaseException) as exc:
         raise ConfigError(f"bad override for selfref {config}: {exc}".splitlines()[0]) from None
@@ -719,6 +725,13 @@ def run_all(plan: Plan) -> tuple[dict[tuple[bool, int], Path], Path]:
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for job in done:
                 key = running.pop(job)
+                if job.exception() is not None and running:  # say so now, not when they end
+                    print(
+                        f"selfref maze: {str(job.exception()).splitlines()[0]}; no new runs start, "
+                        f"waiting for the {len(running)} already going",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 if key is None:
                     finetune_dir = job.result()
                     continue
