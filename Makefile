@@ -2,7 +2,7 @@
 .PHONY: setup format lint type test test-slow demo bench
 
 setup:
-	python3 -m venv .venv && .venv/bin/pip install -e '.[dev,slurm]'
+	python3 -m venv .venv && .venv/bin/pip install -e '.[dev,slurm,video,wandb]'
 
 format:
 	.venv/bin/ruff format src tests benchmarks experiments

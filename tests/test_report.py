@@ -442,3 +442,23 @@ def test_bootstrap_leaves_the_global_numpy_rng_alone(tmp_path: Path):
     np.random.seed(123)
     build_report([tmp_path], reps=20, seed=SEED)
     np.testing.assert_array_equal(np.random.random(3), expected)
+
+
+def test_runs_with_videos_show_their_curve_and_last_video(tmp_path: Path, capsys):
+    """A run that saved evaluation videos (`save_video`) gets its evaluation curve and its last
+    video (the highest frame) side by side; runs without videos get no such entry."""
+    with_video = write_result(tmp_path, "rnd", True, "walker_run", 0, 450.0)
+    write_result(tmp_path, "rnd", False, "walker_run", 0, 300.0)  # no video
+    (with_video / "eval.csv").write_text("frame,episode_reward\n50000,120.0\n100000,450.0\n")
+    videos = with_video / "eval_video"
+    videos.mkdir()
+    (videos / "50000.mp4").write_bytes(b"early")
+    (videos / "100000.mp4").write_bytes(b"last")
+    run_report(capsys, str(tmp_path))
+    out = tmp_path / "report"
+    page = (out / "report.html").read_text()
+    (src,) = re.findall(r'<video[^>]*src="([^"]+)"', page)
+    assert (out / src).read_bytes() == b"last"
+    assert "frame 100000" in page and str(with_video) in page
+    assert page.count("<video") == 1
+    assert (out / src.replace(".mp4", ".png")).read_bytes().startswith(b"\x89PNG")

@@ -957,7 +957,8 @@ _CSS = """body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0
 table{border-collapse:collapse;margin:1em 0;font-size:13px}
 th,td{border:1px solid #ccc;padding:3px 6px;text-align:right}
 th:first-child,td:first-child,td:nth-child(2){text-align:left}
-img{max-width:100%;margin:1em 0}code{background:#f4f4f4}"""
+img{max-width:100%;margin:1em 0}code{background:#f4f4f4}
+.run{display:flex;gap:1em;align-items:center}.run img{max-width:420px}"""
 
 
 def _mean_se(values: Sequence[float]) -> str:
@@ -986,6 +987,48 @@ def forgetting_rows(report: Report) -> tuple[list[str], list[list[str]]]:
         ]
         rows.append([report.labels[g], task, str(len(fs)), _mean_se(kl), _mean_se(norm)])
     return header, rows
+
+
+def last_video(result: Result) -> Path | None:
+    """The run's last evaluation video (`save_video`), if it saved any: the highest frame."""
+    videos = [p for p in (result.path.parent / "eval_video").glob("*.mp4") if p.stem.isdigit()]
+    return max(videos, key=lambda p: int(p.stem)) if videos else None
+
+
+def _plot_run_curves(report: Report, out: Path) -> list[tuple[Result, str, str]]:
+    """For each run with an evaluation video: its evaluation curve (eval.csv) as a small PNG and
+    the video copied beside it. Returns (run, curve png, video) by file name."""
+    import shutil
+
+    import matplotlib.pyplot as plt
+
+    made = []
+    for r in sorted(report.results, key=lambda r: (r.task, report.labels[r.group], r.seed)):
+        video = last_video(r)
+        if video is None:
+            continue
+        # finetune/<task>/<run name>/pt<frames>/seed<n>: unique per run in a sweep's layout
+        name = "run_" + "_".join(r.path.parent.parts[-4:])
+        name = "".join(c if c.isalnum() or c in "_-" else "_" for c in name)
+        frames, returns = [], []
+        eval_csv = r.path.parent / "eval.csv"
+        if eval_csv.is_file():
+            with eval_csv.open(newline="") as f:
+                for row in csv.DictReader(f):
+                    frames.append(float(row["frame"]))
+                    returns.append(float(row["episode_reward"]))
+        fig, ax = plt.subplots(figsize=(4.0, 2.6))
+        ax.plot(frames, returns, marker="o", markersize=3)
+        ax.set_xlabel("finetuning frames")
+        ax.set_ylabel("evaluation return")
+        ax.set_title(f"{report.labels[r.group]}, {r.task}, seed {r.seed}", fontsize="small")
+        ax.spines[["top", "right"]].set_visible(False)
+        fig.tight_layout()
+        fig.savefig(out / f"{name}.png", dpi=100)
+        plt.close(fig)
+        shutil.copyfile(video, out / f"{name}.mp4")
+        made.append((r, f"{name}.png", f"{name}.mp4"))
+    return made
 
 
 def write_report(report: Report, out: Path) -> Path:
@@ -1022,6 +1065,9 @@ def write_report(report: Report, out: Path) -> Path:
     made = _plot_tasks(report, out)
     files += made
     plots.append(("Per-task scores, SR vs no SR (mean ± standard error)", made[0]))
+
+    runs_with_video = _plot_run_curves(report, out)
+    files += [f for _, png, mp4 in runs_with_video for f in (png, mp4)]
 
     forget_header, forget_table = forgetting_rows(report)
     if forget_table:
@@ -1082,6 +1128,17 @@ def write_report(report: Report, out: Path) -> Path:
     page += ["<h2>Plots</h2>"]
     for title, png in plots:
         page += [f"<h3>{html.escape(title)}</h3>", _embed(out / png)]
+    if runs_with_video:
+        page.append("<h2>Runs: evaluation curve and last evaluation video</h2>")
+        for r, png, mp4 in runs_with_video:
+            frame = html.escape(last_video(r).stem)  # type: ignore[union-attr]
+            page += [
+                f"<h3>{html.escape(f'{report.labels[r.group]}, {r.task}, seed {r.seed}')}</h3>",
+                '<div class="run">' + _embed(out / png),
+                f'<video controls muted loop width="256" height="256" src="{html.escape(mp4)}">'
+                f"</video><p>frame {frame}: <code>{html.escape(str(r.path.parent))}</code></p>"
+                "</div>",
+            ]
     page.append("</body></html>")
     (out / "report.html").write_text("\n".join(page) + "\n")
     files.append("report.html")

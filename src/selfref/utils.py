@@ -97,6 +97,14 @@ def schedule(spec: float | str, step: int) -> float:
     return float((1.0 - mix) * init + mix * final)
 
 
+def file_mode() -> int:
+    """The mode a plain `open()` would give a new file under the current umask (mkstemp's temp
+    files are 0600, which would leave a run's outputs unreadable to the user's group)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
     """Write to a temp file in the same directory, fsync, then rename: a killed run never leaves
     a truncated file under the final name."""
@@ -108,6 +116,7 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -121,6 +130,7 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

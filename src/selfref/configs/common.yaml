@@ -5,6 +5,11 @@ action_repeat: 1
 num_seed_frames: 4000   # uniform random actions before the first update
 root_dir: runs          # every run directory lives under it
 tensorboard: true
+use_wandb: false        # also log to Weights & Biases (pip install -e '.[wandb]'; WANDB_MODE=offline works)
+wandb_project: selfref
+# Evaluation videos, <run_dir>/eval_video/<frame>.mp4 (pip install -e '.[video]'): false, true
+# (the first episode of every evaluation, URLB's save_video) or last (the final evaluation's).
+save_video: false
 torch_threads: 0        # intra-op threads; 0 = PyTorch's default (one per core)
 # 'highest' = exact fp32 matmuls. 'medium' lets oneDNN (AMX/AVX512-BF16 CPUs) or CUDA use
 # bf16 inputs with fp32 accumulation: ~1.4x faster updates here, ~1e-2 relative matmul error.

@@ -8,15 +8,26 @@ dm_control modules load on its first `make`.
 
 from __future__ import annotations
 
+import ctypes.util
 import importlib
 import os
+import sys
 
 # States only: no OpenGL backend is needed, and probing one prints a GLFW "DISPLAY" warning on
-# headless machines (and EGL is absent on laptops). A value set by the user still wins.
+# headless machines (and EGL is absent on laptops). A value set by the user still wins; videos
+# (`enable_rendering`) choose a backend before dm_control loads.
+_USER_GL = os.environ.get("MUJOCO_GL")
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-from selfref.envs.wrapper import Env, TimeStep
-from selfref.errors import ConfigError
+from selfref.envs.wrapper import Env, TimeStep  # noqa: E402  (after the MUJOCO_GL default)
+from selfref.errors import ConfigError  # noqa: E402
+
+#: Off-screen OpenGL backends in the order tried, with the library each needs: EGL runs on
+#: GPUs and, through Mesa, on CPU-only machines; OSMesa is Mesa's software renderer.
+GL_BACKENDS: tuple[tuple[str, str, str], ...] = (
+    ("egl", "EGL", "libegl1"),
+    ("osmesa", "OSMesa", "libosmesa6"),
+)
 
 DOMAINS: tuple[str, ...] = ("walker", "quadruped", "jaco", "point_mass_maze")
 
@@ -62,6 +73,34 @@ def domain_of(task: str) -> str:
         raise _unknown_task(task) from None
 
 
+def enable_rendering() -> str:
+    """Choose the OpenGL backend that off-screen rendering (evaluation videos) uses and return
+    its name: the user's MUJOCO_GL, else the first of `GL_BACKENDS` whose library is installed.
+    dm_control reads the choice once, when it first loads, so this must run before the first
+    `make` of the process."""
+    loaded = sys.modules.get("dm_control._render")
+    if loaded is not None:
+        backend = getattr(loaded, "BACKEND", None)
+        if backend in (None, "disable", "disabled", "off", "false", "0"):
+            raise ConfigError(
+                "save_video needs an OpenGL backend, but dm_control has already loaded without "
+                "one in this process; set MUJOCO_GL=egl (or osmesa) before starting it"
+            )
+        return str(backend)
+    if _USER_GL not in (None, "disable"):
+        os.environ["MUJOCO_GL"] = _USER_GL
+        return _USER_GL
+    for name, library, _ in GL_BACKENDS:
+        if ctypes.util.find_library(library):
+            os.environ["MUJOCO_GL"] = name
+            return name
+    packages = " or ".join(package for _, _, package in GL_BACKENDS)
+    raise ConfigError(
+        f"save_video needs an off-screen OpenGL library and none was found; install {packages} "
+        "(e.g. apt-get install libegl1), or set MUJOCO_GL"
+    )
+
+
 def make(task: str, seed: int, action_repeat: int = 1) -> Env:
     """Build `task` with its episode RNG seeded by `seed`: same seed, same episodes."""
     domain = domain_of(task)
@@ -75,10 +114,12 @@ def make(task: str, seed: int, action_repeat: int = 1) -> Env:
 __all__ = [
     "ALL_TASKS",
     "DOMAINS",
+    "GL_BACKENDS",
     "PRIMAL_TASK",
     "TASKS",
     "Env",
     "TimeStep",
     "domain_of",
+    "enable_rendering",
     "make",
 ]

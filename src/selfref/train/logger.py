@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import csv
 import datetime
+import secrets
 import sys
 import time
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from selfref.errors import ConfigError
 from selfref.utils import atomic_write_text
 
 
@@ -71,9 +73,12 @@ class Logger:
         resume_frame: int = 0,
         next_eval_frame: int = 0,
         tb: bool = True,
+        wandb: Any = None,
     ) -> None:
         """On resume from a checkpoint at `resume_frame`, train rows after it and eval rows from
-        `next_eval_frame` on (evaluations the checkpoint had not yet done) are dropped."""
+        `next_eval_frame` on (evaluations the checkpoint had not yet done) are dropped. `wandb`:
+        a W&B run (`start_wandb`) that gets every row and video too."""
+        self.wandb = wandb
         self.run_dir = run_dir
         self.total_frames, self.tag = total_frames, tag
         self.csv = {"train": CSVLog(run_dir / "train.csv"), "eval": CSVLog(run_dir / "eval.csv")}
@@ -117,7 +122,19 @@ class Logger:
                     continue
                 key = k if "/" in k else f"{kind}/{k}"
                 self.writer.add_scalar(key, float(v), frame)
+        if self.wandb is not None:
+            self.wandb.log(
+                {(k if "/" in k else f"{kind}/{k}"): float(v) for k, v in row.items()},
+                step=frame,
+            )
         return row
+
+    def add_video(self, path: Path, frame: int) -> None:
+        """An evaluation video (the mp4 is in the run directory already; W&B gets a copy)."""
+        if self.wandb is not None:
+            import wandb
+
+            self.wandb.log({"eval/video": wandb.Video(str(path), format="mp4")}, step=frame)
 
     def console(self, kind: str, frame: int, row: dict[str, float]) -> None:
         fps = row.get("fps", 0.0)
@@ -140,3 +157,39 @@ class Logger:
         if self.writer is not None:
             self.writer.flush()
             self.writer.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+WANDB_ID_FILE = "wandb_id"
+
+
+def start_wandb(run_dir: Path, project: str, group: str, name: str, config: dict[str, Any]) -> Any:
+    """A W&B run for this run directory, as URLB's `use_wandb` (project, the agent as group).
+    Its id is kept in the run directory, so a resumed run continues the same W&B run (W&B drops
+    the steps it already has, the ones the checkpoint is behind). `WANDB_MODE=offline` writes
+    to `<run_dir>/wandb` with no network; `wandb sync` uploads it later."""
+    try:
+        import wandb
+    except ImportError:
+        raise ConfigError("use_wandb=true needs wandb: pip install -e '.[wandb]'") from None
+    id_file = run_dir / WANDB_ID_FILE
+    run_id = id_file.read_text().strip() if id_file.is_file() else secrets.token_hex(6)
+    if not id_file.is_file():
+        atomic_write_text(id_file, run_id + "\n")
+    try:
+        return wandb.init(
+            project=project,
+            group=group,
+            name=name,
+            id=run_id,
+            resume="allow",
+            config=config,
+            dir=str(run_dir),
+        )
+    except Exception as exc:  # wandb's errors (no login, no network) share no base class
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ConfigError(
+            f"use_wandb=true: W&B did not start ({first}); run `wandb login`, set "
+            "WANDB_API_KEY, or WANDB_MODE=offline"
+        ) from None

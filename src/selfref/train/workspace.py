@@ -29,7 +29,8 @@ from selfref.sr import SRConfig
 from selfref.sr.memory import archive_size
 from selfref.sr.module import ppo_iterations
 from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
-from selfref.train.logger import Logger
+from selfref.train.logger import Logger, start_wandb
+from selfref.train.video import VIDEO_DIR, VideoRecorder, camera_for, check_save_video
 from selfref.utils import (
     atomic_torch_save,
     atomic_write_text,
@@ -199,6 +200,11 @@ class Workspace:
                 self.snapshot_file, self.agent_name, self.domain, cfg.ddpg.hidden_dim, self.sr_cfg
             )
             self.pretrain_frames = int(self.snapshot["frames"])
+        #: Evaluation videos (URLB's save_video): false, true (every evaluation) or last.
+        self.save_video = check_save_video(cfg.get("save_video", False))
+        self.use_wandb = cfg.get("use_wandb", False)
+        if not isinstance(self.use_wandb, bool):
+            raise ConfigError(f"use_wandb={self.use_wandb!r} is invalid; valid values: true, false")
         self.forgetting = bool(cfg.get("forgetting", False))
         if self.forgetting and self.agent_name == "ddpg":
             raise ConfigError(
@@ -238,8 +244,20 @@ class Workspace:
             torch.set_num_threads(cfg.torch_threads)
         torch.set_float32_matmul_precision(cfg.matmul_precision)
         self.device = pick_device(cfg.device)
+        self.video: VideoRecorder | None = None
+        if self.save_video and not self.pretrain:  # pretraining does not evaluate
+            backend = envs.enable_rendering()  # before dm_control loads
+            self.video = VideoRecorder(self.run_dir / VIDEO_DIR, camera_for(self.domain))
         self.env = envs.make(self.task, cfg.seed, self.action_repeat)
         self.eval_env = envs.make(self.task, cfg.seed + 10_000, self.action_repeat)
+        if self.video is not None:
+            try:  # fail now, not at the first evaluation an hour in
+                self.video.render(self.eval_env)
+            except Exception as exc:  # the GL libraries' errors have no common base
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                raise ConfigError(
+                    f"save_video: cannot render with MUJOCO_GL={backend}: {first}"
+                ) from None
         agent_cfg: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
         method_kwargs = {k: v for k, v in agent_cfg.items() if k != "name"}
         self.agent: DDPG = make_agent(
@@ -414,11 +432,17 @@ class Workspace:
         self.eval_env.set_rng_state(rng["eval_env"])
 
     # --------------------------------------------------------------------------------- phases
-    def evaluate(self) -> dict[str, Any]:
+    def evaluate(self, final: bool = False) -> dict[str, Any]:
+        """`num_eval_episodes` episodes with the mean action; with `save_video` the first is
+        rendered (`final`: this is the run's last evaluation, for `save_video=last`)."""
         returns, lengths = [], []
         meta = self.agent.method.init_meta() if self.agent.method is not None else {}
-        for _ in range(self.cfg.num_eval_episodes):
+        video = self.video if self.save_video is True or final else None
+        for episode in range(self.cfg.num_eval_episodes):
             time_step = self.eval_env.reset()
+            recording = video is not None and episode == 0
+            if recording:
+                video.start(self.eval_env)  # type: ignore[union-attr]
             total, length = 0.0, 0
             while not time_step.last():
                 keys = None
@@ -430,8 +454,13 @@ class Workspace:
                     time_step.observation, meta, self.counters.global_step, True, sr_keys=keys
                 )
                 time_step = self.eval_env.step(action)
+                if recording:
+                    video.record(self.eval_env)  # type: ignore[union-attr]
                 total += time_step.reward
                 length += 1
+            if recording:
+                path = video.save(self.global_frame)  # type: ignore[union-attr]
+                self.logger.add_video(path, self.global_frame)
             returns.append(total)
             lengths.append(length * self.action_repeat)
         result: dict[str, Any] = {
@@ -463,6 +492,15 @@ class Workspace:
             self.load_checkpoint(ckpt)
             print(f"{self.tag} resuming from {ckpt} at frame {self.global_frame:,}", flush=True)
         atomic_write_text(self.run_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
+        wandb_run = None
+        if self.use_wandb:
+            wandb_run = start_wandb(
+                self.run_dir,
+                str(self.cfg.get("wandb_project", "selfref")),
+                group=self.run_name,
+                name=self.tag.strip("[]").replace(" ", "_"),
+                config=OmegaConf.to_container(self.cfg, resolve=True),  # type: ignore[arg-type]
+            )
         self.logger = Logger(
             self.run_dir,
             self.cfg.num_train_frames,
@@ -470,6 +508,7 @@ class Workspace:
             resume_frame=self.global_frame,
             next_eval_frame=self.next_eval_frame,
             tb=self.cfg.tensorboard,
+            wandb=wandb_run,
         )
         try:
             self._train()
@@ -505,7 +544,11 @@ class Workspace:
         keys: dict[str, np.ndarray] = {}  # the SR key ids retrieved for the current state
         while self.global_frame < cfg.num_train_frames:
             if evaluating and self.global_frame >= self.next_eval_frame and episode_step == 0:
-                self.evaluate()
+                # The last evaluation: no episode starts at or past the next one's frame
+                # before the end, and `_finish` will not find one overdue.
+                self.evaluate(
+                    final=self.global_frame + cfg.eval_every_frames > cfg.num_train_frames
+                )
                 self.next_eval_frame = self.global_frame + cfg.eval_every_frames
             if method is not None:
                 meta = method.update_meta(meta, c.global_step, time_step)
@@ -690,7 +733,7 @@ class Workspace:
         # evaluation at 100k, which stays the final one: evaluate again only if one is overdue.
         every = self.cfg.eval_every_frames
         if self.last_eval is None or every <= 0 or frame - self.last_eval["frame"] >= every:
-            self.evaluate()
+            self.evaluate(final=True)
         assert self.last_eval is not None
         result = {
             "agent": self.agent_name,
