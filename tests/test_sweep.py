@@ -183,7 +183,10 @@ def test_ablation_runs_are_filed_by_their_setting(grids, root):
     assert all(rel(r, root).parts[0] == "efficiency_quadruped" for r in efficiency.runs)
     finetunes = [r for r in efficiency.runs if r.phase == "finetune"]
     assert {rel(r, root).parts[3:5] for r in finetunes} == {
-        ("rnd", "pt100000"), ("rnd_sr", "pt100000"), ("ddpg", "pt0"), ("ddpg_sr", "pt0")
+        ("rnd", "pt100000"),
+        ("rnd_sr", "pt100000"),
+        ("ddpg", "pt0"),
+        ("ddpg_sr", "pt0"),
     }
     assert all(
         r.snapshot is not None
