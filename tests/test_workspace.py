@@ -4,6 +4,7 @@ resume, snapshot checks."""
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from helpers import kill_after_checkpoint_and_resume
 
 from selfref.errors import ConfigError
 from selfref.train.workspace import Workspace, snapshot_path
-from selfref.utils import atomic_torch_save
+from selfref.utils import CorruptFileError, atomic_torch_save, verified_torch_load
 
 MAZE = "point_mass_maze"
 TASK = "point_mass_maze_reach_top_left"
@@ -136,7 +137,7 @@ def test_incompatible_snapshot_is_refused(tmp_path, tiny):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a snapshot")
     cfg = compose_cfg("finetune", ["agent=rnd", f"task={TASK}", f"snapshot={junk}", *tiny])
-    with pytest.raises(ConfigError, match="cannot read snapshot"):
+    with pytest.raises(ConfigError, match=r"cannot read .*junk\.pt \(not a torch\.save file\)"):
         Workspace(cfg, tmp_path / "x")
     assert not (tmp_path / "x").exists()
 
@@ -162,8 +163,84 @@ def test_atomic_save_never_leaves_a_truncated_file(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         atomic_torch_save({"v": torch.zeros(3)}, target)
     monkeypatch.undo()
-    assert torch.equal(torch.load(target, weights_only=True)["v"], torch.ones(3))
+    loaded = verified_torch_load(target, "", weights_only=True)
+    assert torch.equal(loaded["v"], torch.ones(3))
     assert [p.name for p in tmp_path.iterdir()] == ["snap.pt"]
+
+
+def test_a_damaged_checkpoint_is_never_loaded_silently(tmp_path):
+    """The checksum covers every byte: 4 KB overwritten in the middle, a truncated file and an
+    empty one each give one line naming the file and what to do; a file written by torch.save
+    before checksums existed still loads."""
+    target = tmp_path / "checkpoint.pt"
+    atomic_torch_save({"v": torch.arange(100_000, dtype=torch.float32)}, target)
+    good = target.read_bytes()
+    # Still a plain torch file: the checksum sits in the zip comment, which torch.load ignores.
+    assert torch.equal(
+        torch.load(target, weights_only=True)["v"][-3:], torch.tensor([99997.0, 99998, 99999])
+    )
+    fix = "delete it to rerun this run from its start"
+    middle = len(good) // 2
+    damaged = {
+        "overwritten": good[:middle] + bytes(4096) + good[middle + 4096 :],
+        "truncated": good[: len(good) // 3],
+        "empty": b"",
+    }
+    for name, data in damaged.items():
+        target.write_bytes(data)
+        with pytest.raises(CorruptFileError) as err:
+            verified_torch_load(target, fix, weights_only=True)
+        (line,) = str(err.value).splitlines()
+        assert str(target) in line and line.endswith(fix), name
+    legacy = tmp_path / "legacy.pt"
+    torch.save({"v": torch.ones(2)}, legacy)
+    assert torch.equal(verified_torch_load(legacy, fix, weights_only=True)["v"], torch.ones(2))
+
+
+def test_a_resumed_run_removes_the_temp_files_of_an_interrupted_write(tmp_path, tiny):
+    ws = finetune(tmp_path, tiny, agent="ddpg", frames=1000)
+    ws.run_dir.mkdir(parents=True)
+    (ws.run_dir / "snapshots").mkdir()
+    (ws.run_dir / "eval_video").mkdir()
+    stale = [
+        ws.run_dir / ".checkpoint.pt.x1y2.tmp",
+        ws.run_dir / "snapshots" / ".snapshot_2000.pt.abcd.tmp",
+        ws.run_dir / "eval_video" / ".1000.mp4.q9.tmp.mp4",
+    ]
+    keep = ws.run_dir / "notes.txt"
+    keep.write_text("mine")
+    for p in stale:
+        p.write_bytes(b"partial")
+    ws.run()
+    assert not any(p.exists() for p in stale) and keep.read_text() == "mine"
+
+
+def test_a_second_writer_on_a_run_directory_is_refused(tmp_path, tiny):
+    """While one process holds a run directory, another start on it is refused in one line
+    naming the holder; the lock dies with its holder (kill -9), so it never stays stuck."""
+    ws = finetune(tmp_path, tiny, agent="ddpg", frames=1000)
+    ws.run_dir.mkdir(parents=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from selfref.utils import RunLock; "
+            f"RunLock({str(ws.run_dir)!r}).acquire(); print('held', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        with pytest.raises(ConfigError) as err:
+            ws.run()
+        (line,) = str(err.value).splitlines()
+        assert f"is in use by pid {holder.pid} on " in line
+        assert not (ws.run_dir / "train.csv").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    assert finetune(tmp_path, tiny, agent="ddpg", frames=1000).run() is not None
 
 
 def _cli(*args: str) -> list[str]:

@@ -46,6 +46,7 @@ from selfref.utils import (
     make_adam,
     pick_device,
     set_seed,
+    verified_torch_load,
 )
 
 RESULT_NAME = "distill.json"
@@ -111,10 +112,9 @@ def load_teacher(run_dir: str | Path, device: torch.device) -> Teacher:
     """The agent (networks, method, SR query module and reference memory) as it finished."""
     run = check_run(run_dir)
     path = run / CHECKPOINT_NAME
-    try:  # our own checkpoint format, which carries RNG states (numpy objects)
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ConfigError(f"cannot read {path}: {exc}".splitlines()[0]) from None
+    ckpt = verified_torch_load(  # our own checkpoint format: RNG states (numpy objects)
+        path, "rerun the teacher's finetuning with keep_checkpoint=true", weights_only=False
+    )
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{path} is not a selfref checkpoint")
     result = json.loads((run / "result.json").read_text())

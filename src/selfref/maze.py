@@ -43,6 +43,7 @@ from matplotlib.patches import Circle, Rectangle
 from omegaconf import DictConfig, OmegaConf
 
 from selfref.errors import ConfigError
+from selfref.utils import verified_torch_load
 
 if TYPE_CHECKING:
     from selfref.train.workspace import Workspace
@@ -237,7 +238,9 @@ def load_visited(run_dir: Path) -> VisitedStates:
             f"{run_dir} has no {CHECKPOINT_NAME} (it ran with keep_checkpoint=false); "
             "delete the run directory so that `selfref maze` reruns it"
         )
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)  # ours: holds RNG states
+    ckpt = verified_torch_load(  # ours: holds RNG states
+        path, "delete the run directory so that `selfref maze` reruns it", weights_only=False
+    )
     replay, cfg = ckpt["replay"], ckpt["config"]
     arrays = replay["arrays"]
     written = int(replay["num_transitions"]) + int(replay["num_episodes"])

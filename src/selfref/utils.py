@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import io
 import itertools
 import os
 import random
 import re
+import socket
 import sys
 import tempfile
+import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -105,15 +109,43 @@ def file_mode() -> int:
     return 0o666 & ~mask
 
 
+#: `atomic_torch_save` stores the SHA-256 of the archive torch.save wrote in its zip comment
+#: (which torch.load and zipfile ignore: the file stays a plain torch file), so that a damaged
+#: checkpoint or snapshot is never loaded silently.
+CHECKSUM_TAG = b"selfref-sha256:"
+_EOCD = b"PK\x05\x06"  # the zip end-of-central-directory record: 22 bytes + the comment
+_COMMENT_LEN = len(CHECKSUM_TAG) + 64
+
+
+class CorruptFileError(ConfigError):
+    """A checkpoint or snapshot that fails its checksum or cannot be read."""
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
-    """Write to a temp file in the same directory, fsync, then rename: a killed run never leaves
-    a truncated file under the final name."""
+    """torch.save with its checksum in the zip comment, to a temp file in the same directory,
+    fsync, then rename: a killed run never leaves a truncated file under the final name, and a
+    file damaged later fails `verified_torch_load`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with os.fdopen(fd, "w+b") as f:
             torch.save(obj, f)
+            f.flush()
+            size = f.seek(0, os.SEEK_END)
+            f.seek(size - 22)
+            if f.read(4) != _EOCD:  # torch.save writes no comment: its record ends the file
+                raise RuntimeError(f"unexpected torch.save layout writing {path}")
+            f.seek(0)
+            digest = hashlib.sha256()
+            left = size - 2  # everything but the comment length
+            while left:
+                chunk = f.read(min(left, 1 << 24))
+                digest.update(chunk)
+                left -= len(chunk)
+            comment = CHECKSUM_TAG + digest.hexdigest().encode()
+            f.seek(size - 2)
+            f.write(len(comment).to_bytes(2, "little") + comment)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, file_mode())
@@ -121,6 +153,84 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def verified_torch_load(path: str | os.PathLike[str], fix: str, weights_only: bool) -> Any:
+    """torch.load of what `atomic_torch_save` wrote, after checking its checksum (files written
+    without one load unchecked). A damaged or unreadable file is one CorruptFileError naming
+    it, the reason, and `fix` (what to do about it)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CorruptFileError(f"cannot read {path}: {exc.strerror or exc}; {fix}") from None
+    eocd = len(data) - 22 - _COMMENT_LEN
+    tagged = data.endswith(CHECKSUM_TAG, 0, len(data) - 64) or CHECKSUM_TAG in data[-200:]
+    if tagged:
+        stored = data[-64:]
+        intact = eocd >= 0 and data[eocd : eocd + 4] == _EOCD
+        intact = intact and data[eocd + 20 : eocd + 22] == _COMMENT_LEN.to_bytes(2, "little")
+        actual = hashlib.sha256(memoryview(data)[: eocd + 20]).hexdigest().encode()
+        if not intact or actual != stored:
+            raise CorruptFileError(f"{path} is damaged (its checksum does not match); {fix}")
+    if not data.startswith(b"PK\x03\x04"):  # torch.save's zip archive
+        reason = "the file is empty" if not data else "not a torch.save file"
+        raise CorruptFileError(f"cannot read {path} ({reason}); {fix}")
+    try:
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=weights_only)
+    except Exception as exc:  # truncated or foreign: torch's errors share no base class
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        first = first if len(first) <= 100 else first[:97] + "..."
+        raise CorruptFileError(f"cannot read {path} ({first}); {fix}") from None
+
+
+class RunLock:
+    """One writer per run directory: an exclusive `flock` on `<run_dir>/.lock`, held while the
+    run trains. The kernel drops it when the process ends, however it ends, so a crashed run
+    never leaves it stuck. The file names the holder for the refusal message."""
+
+    NAME = ".lock"
+
+    def __init__(self, run_dir: str | os.PathLike[str]) -> None:
+        self.path = Path(run_dir) / self.NAME
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock
+            return
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, file_mode())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise ConfigError(
+                f"run directory {self.path.parent} is in use by {holder}; wait for that run to "
+                "end or stop it (two processes would interleave its logs and checkpoints)"
+            ) from None
+        os.ftruncate(fd, 0)
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing drops the flock
+            self.fd = None
+
+
+def remove_stale_temp_files(directory: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temp files an interrupted atomic write left (`.<name>.<random>.tmp`). Only
+    the run directory's own writer may call this (it holds the run's lock)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    stale = [p for pattern in (".*.tmp", ".*.tmp.mp4") for p in directory.glob(pattern)]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:

@@ -64,7 +64,7 @@ class VideoRecorder:
     def save(self, frame: int) -> Path:
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self.directory / f"{frame}.mp4"
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".mp4", dir=self.directory)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.mp4", dir=self.directory)
         os.close(fd)
         try:
             self.imageio.mimsave(tmp, self.frames, fps=self.fps, macro_block_size=1)

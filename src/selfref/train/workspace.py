@@ -32,12 +32,15 @@ from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
 from selfref.train.logger import Logger, start_wandb
 from selfref.train.video import VIDEO_DIR, VideoRecorder, camera_for, check_save_video
 from selfref.utils import (
+    RunLock,
     atomic_torch_save,
     atomic_write_text,
     flush_denormals,
     keep_freed_memory,
     pick_device,
+    remove_stale_temp_files,
     set_seed,
+    verified_torch_load,
 )
 
 SNAPSHOT_FORMAT = "selfref-snapshot/1"
@@ -78,10 +81,9 @@ def load_snapshot(
             "or pass snapshot=<path>"
         )
         raise ConfigError(f"snapshot not found: {path}; {where}")
-    try:
-        snap = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # corrupt or foreign file
-        raise ConfigError(f"cannot read snapshot {path}: {exc}".splitlines()[0]) from None
+    snap = verified_torch_load(
+        path, "delete it and rerun its pretraining, or choose another snapshot", weights_only=True
+    )
     if not isinstance(snap, dict) or snap.get("format") != SNAPSHOT_FORMAT:
         raise ConfigError(f"{path} is not a selfref snapshot (expected format {SNAPSHOT_FORMAT})")
     for key, want in (("agent", agent), ("domain", domain), ("hidden_dim", hidden_dim)):
@@ -394,8 +396,10 @@ class Workspace:
     def load_checkpoint(self, path: Path) -> None:
         # On CPU: RNG states and numpy-backed state must be CPU tensors; modules and optimisers
         # move what they load to their own device.
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        if ckpt.get("format") != CHECKPOINT_FORMAT:
+        ckpt = verified_torch_load(  # ours: holds RNG states (numpy objects)
+            path, "delete it to rerun this run from its start", weights_only=False
+        )
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ConfigError(f"{path} is not a selfref checkpoint")
         old: dict[str, Any] = ckpt["config"]
         new: dict[str, Any] = OmegaConf.to_container(self.cfg, resolve=True)  # type: ignore[assignment]
@@ -486,6 +490,18 @@ class Workspace:
             print(f"{self.tag} already complete: {self.done_file} (delete it to rerun)", flush=True)
             return json.loads(self.done_file.read_text())
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        lock = RunLock(self.run_dir)
+        lock.acquire()  # one writer per run directory
+        try:
+            return self._run()
+        finally:
+            lock.release()
+
+    def _run(self) -> dict[str, Any] | None:
+        # Left by a kill mid-write; only this run's writer (it holds the lock) may remove them.
+        for directory in (self.run_dir, self.snapshot_dir(), self.run_dir / VIDEO_DIR):
+            for stale in remove_stale_temp_files(directory):
+                print(f"{self.tag} removed {stale.name}, left by an interrupted write", flush=True)
         self._build()
         ckpt = self.run_dir / CHECKPOINT_NAME
         if ckpt.exists():
