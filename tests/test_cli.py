@@ -24,6 +24,16 @@ TASK = "point_mass_maze_reach_top_left"
         (["finetune", "task=walker_fly"], "'walker_fly'", "walker_stand"),
         (["finetune", "task=walker_run,walker_fly"], "'walker_fly'", "walker_stand"),
         (["train"], "'train'", "pretrain, finetune, demo"),
+        # Types and ranges, refused before the run directory (named after the seed) is kept.
+        (["finetune", "agent=ddpg", "seed=abc"], "seed='abc'", "integers >= 0"),
+        (["finetune", "agent=ddpg", "seed=1.5"], "seed=1.5", "integers >= 0"),
+        (["finetune", "agent=ddpg", "seed=[1,2]"], "seed=[1, 2]", "integers >= 0"),
+        (["pretrain", "num_seed_frames=-100"], "num_seed_frames=-100", "integers >= 0"),
+        (["finetune", "agent=ddpg", "num_eval_episodes=0"], "num_eval_episodes=0", ">= 1"),
+        (["finetune", "agent=ddpg", "ddpg.lr=fast"], "ddpg.lr='fast'", "(0, inf)"),
+        (["finetune", "agent=ddpg", "ddpg.critic_target_tau=2"], "tau=2", "(0, 1]"),
+        (["finetune", "agent=ddpg", "save_video=maybe"], "save_video='maybe'", "false, true"),
+        (["finetune", "agent=ddpg", "use_wandb=1"], "use_wandb=1", "true, false"),
     ],
 )
 def test_bad_values_give_one_line_errors(args, bad, choices, capsys, tmp_path):

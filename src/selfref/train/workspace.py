@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import gc
 import json
+import math
 import random
 import time
 from dataclasses import dataclass
@@ -113,7 +114,7 @@ def load_snapshot(
 INIT_DEFAULTS = {"critic": True, "critic_target": False, "method": True}
 
 
-def _check_positive(cfg: DictConfig) -> None:
+def _check_values(cfg: DictConfig) -> None:
     for key in (
         "action_repeat",
         "num_train_frames",
@@ -126,8 +127,31 @@ def _check_positive(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, int) or value < 1:
             raise ConfigError(f"{key}={value!r} is invalid; valid values: integers >= 1")
-    if not 0.0 < cfg.replay.discount <= 1.0:
-        raise ConfigError(f"replay.discount={cfg.replay.discount} is invalid; valid range: (0, 1]")
+    for key in ("seed", "num_seed_frames", "checkpoint_every_frames", "eval_every_frames"):
+        value = OmegaConf.select(cfg, key, default=0)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(f"{key}={value!r} is invalid; valid values: integers >= 0")
+    if cfg.phase == "finetune":
+        value = cfg.num_eval_episodes  # the score is their mean: none would make it NaN
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(
+                f"num_eval_episodes={value!r} is invalid; valid values: integers >= 1"
+            )
+    # (low, high, low included, high included) for the real-valued settings.
+    ranges = {
+        "replay.discount": (0.0, 1.0, False, True),
+        "ddpg.lr": (0.0, math.inf, False, False),
+        "ddpg.critic_target_tau": (0.0, 1.0, False, True),
+        "ddpg.stddev_clip": (0.0, math.inf, True, False),
+    }
+    for key, (low, high, low_in, high_in) in ranges.items():
+        value = OmegaConf.select(cfg, key)
+        real = isinstance(value, int | float) and not isinstance(value, bool)
+        inside = real and (value >= low if low_in else value > low)
+        inside = inside and (value <= high if high_in else value < high)
+        if not inside:
+            span = f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+            raise ConfigError(f"{key}={value!r} is invalid; valid range: {span}")
 
 
 # ------------------------------------------------------------------------------------- the loop
@@ -148,6 +172,7 @@ class Workspace:
         if self.phase not in ("pretrain", "finetune"):
             raise ConfigError(f"unknown phase {self.phase!r}; valid choices: pretrain, finetune")
         self.pretrain = self.phase == "pretrain"
+        _check_values(cfg)  # types and ranges first: seed=abc must not reach a file name
         self.agent_name: str = cfg.agent.name
         check_agent(self.agent_name, pretrain=self.pretrain)
         if self.pretrain:
@@ -161,7 +186,6 @@ class Workspace:
             self.task = cfg.task
             self.domain = envs.domain_of(self.task)
         self.action_repeat: int = cfg.action_repeat
-        _check_positive(cfg)
         #: What finetuning copies from the snapshot (`DDPG.init_from_pretrained`).
         self.init: dict[str, bool] = {}
         for key, default in INIT_DEFAULTS.items():
@@ -496,6 +520,8 @@ class Workspace:
             return self._run()
         finally:
             lock.release()
+            if [p.name for p in self.run_dir.iterdir()] == [RunLock.NAME]:  # refused in _build
+                (self.run_dir / RunLock.NAME).unlink(missing_ok=True)
 
     def _run(self) -> dict[str, Any] | None:
         # Left by a kill mid-write; only this run's writer (it holds the lock) may remove them.
