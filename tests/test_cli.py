@@ -24,7 +24,21 @@ TASK = "point_mass_maze_reach_top_left"
         (["finetune", "task=walker_fly"], "'walker_fly'", "walker_stand"),
         (["finetune", "task=walker_run,walker_fly"], "'walker_fly'", "walker_stand"),
         (["train"], "'train'", "pretrain, finetune, demo"),
-        # Types and ranges, refused before the run directory (named after the seed) is kept.
+    ],
+)
+def test_bad_values_give_one_line_errors(args, bad, choices, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main([*args, f"root_dir={tmp_path}"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("selfref: error:") and bad in err and choices in err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize(
+    ("args", "bad", "choices"),
+    [
         (["finetune", "agent=ddpg", "seed=abc"], "seed='abc'", "integers >= 0"),
         (["finetune", "agent=ddpg", "seed=1.5"], "seed=1.5", "integers >= 0"),
         (["finetune", "agent=ddpg", "seed=[1,2]"], "seed=[1, 2]", "integers >= 0"),
@@ -36,11 +50,13 @@ TASK = "point_mass_maze_reach_top_left"
         (["finetune", "agent=ddpg", "use_wandb=1"], "use_wandb=1", "true, false"),
     ],
 )
-def test_bad_values_give_one_line_errors(args, bad, choices, capsys, tmp_path):
-    with pytest.raises(SystemExit) as exc:
-        main([*args, f"root_dir={tmp_path}"])
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip()
+def test_bad_types_and_ranges_give_one_line_errors(args, bad, choices, tmp_path):
+    """Refused inside the run (Hydra has made its directory, named after the seed, by then):
+    one line, exit 2, and the directory removed again. A fresh process each: Hydra's job
+    logging set up in this one would outlive the capture it wrote to."""
+    out = run_cli(*args, f"root_dir={tmp_path}")
+    assert out.returncode == 2
+    err = out.stderr.strip()
     assert len(err.splitlines()) == 1, err
     assert err.startswith("selfref: error:") and bad in err and choices in err
     assert not any(tmp_path.iterdir())  # nothing written
