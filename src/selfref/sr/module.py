@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, check_range
 from selfref.replay import Batch
 from selfref.sr.aggregate import ENCODERS
 from selfref.sr.memory import BACKENDS, ReferenceMemory
@@ -113,14 +113,8 @@ class SRConfig:
             "max_grad_norm": (0.0, math.inf, False, True),  # inf: no clipping
             "identity_coef": (0.0, math.inf, True, False),
         }
-        for key, (low, high, low_in, high_in) in ranges.items():
-            value = getattr(self.ppo, key)
-            real = isinstance(value, int | float) and not isinstance(value, bool)
-            inside = real and (value >= low if low_in else value > low)
-            inside = inside and (value <= high if high_in else value < high)
-            if not inside:
-                span = f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
-                raise ConfigError(f"sr.ppo.{key}={value!r} is invalid; valid range: {span}")
+        for key, bounds in ranges.items():
+            check_range(f"sr.ppo.{key}", getattr(self.ppo, key), *bounds)
 
     #: Settings that change finetuning only (or a finetuning run's update): they name finetuning
     #: runs but not the snapshot a finetuning run starts from (`snapshot_tag`).

@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs
 from selfref.agents import DDPG, check_agent, make_agent
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, check_range
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig
 from selfref.sr.memory import archive_size
@@ -144,14 +144,8 @@ def _check_values(cfg: DictConfig) -> None:
         "ddpg.critic_target_tau": (0.0, 1.0, False, True),
         "ddpg.stddev_clip": (0.0, math.inf, True, False),
     }
-    for key, (low, high, low_in, high_in) in ranges.items():
-        value = OmegaConf.select(cfg, key)
-        real = isinstance(value, int | float) and not isinstance(value, bool)
-        inside = real and (value >= low if low_in else value > low)
-        inside = inside and (value <= high if high_in else value < high)
-        if not inside:
-            span = f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
-            raise ConfigError(f"{key}={value!r} is invalid; valid range: {span}")
+    for key, bounds in ranges.items():
+        check_range(key, OmegaConf.select(cfg, key), *bounds)
 
 
 # ------------------------------------------------------------------------------------- the loop
