@@ -385,4 +385,4 @@ def test_tiny_real_run_and_reuse(
     with pytest.raises(SystemExit):
         maze.main([*args, "ddpg.hidden_dim=64"])
     err = capfd.readouterr().err
-    assert "holds a finished run with other settings (differs in: ddpg)" in err
+    assert "holds a finished run with other settings (ddpg.hidden_dim: 32 → 64)" in err

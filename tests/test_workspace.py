@@ -151,6 +151,31 @@ def test_finished_run_is_not_overwritten(tmp_path, tiny):
     assert (ws.run_dir / "result.json").read_text() == before
 
 
+def test_resume_with_changed_settings_is_refused_naming_them(tmp_path, tiny):
+    """An interrupted run (checkpoint, no summary) resumed with other replay settings is refused
+    before anything is written; changing where and how it logs is allowed."""
+    ws = pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true")
+    (ws.run_dir / "summary.json").unlink()  # as if killed after its last checkpoint
+    saved = (ws.run_dir / "config.yaml").read_text()
+    for extra, named in (
+        ({"replay.nstep": "1", "replay.discount": "0.5"},
+         "replay.discount: 0.99 → 0.5; replay.nstep: 3 → 1"),
+        ({"replay.capacity": "500"}, "replay.capacity: 20000 → 500"),
+        ({"num_seed_frames": "100"}, "num_seed_frames: 500 → 100"),
+        ({"action_repeat": "2"}, "action_repeat: 1 → 2"),
+    ):  # fmt: skip
+        with pytest.raises(ConfigError) as info:
+            pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true", **extra)
+        message = str(info.value)
+        assert "\n" not in message and f"({named})" in message, message
+        assert (ws.run_dir / "config.yaml").read_text() == saved
+        assert not (ws.run_dir / "summary.json").exists()
+    # Logging, threads and checkpoint cadence may change: it resumes and finishes.
+    pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true", torch_threads="2",
+             checkpoint_every_frames="500")  # fmt: skip
+    assert (ws.run_dir / "summary.json").exists()
+
+
 def test_atomic_save_never_leaves_a_truncated_file(tmp_path, monkeypatch):
     target = tmp_path / "snap.pt"
     atomic_torch_save({"v": torch.ones(3)}, target)

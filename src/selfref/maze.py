@@ -42,6 +42,7 @@ from matplotlib.colors import LogNorm, Normalize
 from matplotlib.patches import Circle, Rectangle
 from omegaconf import DictConfig, OmegaConf
 
+from selfref.config import changed_settings
 from selfref.errors import ConfigError
 from selfref.utils import verified_torch_load
 
@@ -533,23 +534,6 @@ def compose(config: str, overrides: list[str]) -> DictConfig:
         raise ConfigError(f"bad override for selfref {config}: {exc}".splitlines()[0]) from None
 
 
-#: What makes two runs the same run: a finished directory is reused only if these agree.
-SAME_RUN_KEYS = (
-    "phase",
-    "agent",
-    "domain",
-    "task",
-    "seed",
-    "ddpg",
-    "sr",
-    "replay",
-    "action_repeat",
-    "num_seed_frames",
-    "num_train_frames",
-    "snapshot_ts",
-)
-
-
 def check_extra(extra: Sequence[str]) -> None:
     for item in extra:
         key = item.partition("=")[0].lstrip("+~")
@@ -627,11 +611,11 @@ def _same_run(run_dir: Path, cfg: DictConfig) -> None:
     saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     want = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(saved, dict) and isinstance(want, dict)
-    differ = [k for k in SAME_RUN_KEYS if saved.get(k) != want.get(k)]
+    differ = changed_settings(saved, want)  # a finished run is reused only if it is this one
     if differ:
         raise ConfigError(
-            f"{run_dir} holds a finished run with other settings (differs in: "
-            f"{', '.join(differ)}); pass another --root or delete that directory"
+            f"{run_dir} holds a finished run with other settings ({'; '.join(differ)}); "
+            "pass another --root or delete that directory"
         )
 
 

@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs
 from selfref.agents import DDPG, check_agent, make_agent
+from selfref.config import changed_settings
 from selfref.errors import ConfigError, check_range
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig
@@ -422,15 +423,12 @@ class Workspace:
         old: dict[str, Any] = ckpt["config"]
         new: dict[str, Any] = OmegaConf.to_container(self.cfg, resolve=True)  # type: ignore[assignment]
         old.setdefault("sr", new["sr"] if not self.sr_cfg.enabled else None)  # pre-SR checkpoints
-        changed = [
-            k
-            for k in ("phase", "agent", "domain", "task", "seed", "ddpg", "sr")
-            if old.get(k) != new.get(k)
-        ]
+        changed = changed_settings(old, new)
         if changed:
             raise ConfigError(
-                f"run directory {self.run_dir} holds a checkpoint of a different run "
-                f"(differs in: {', '.join(changed)}); use another hydra.run.dir"
+                f"run directory {self.run_dir} holds a checkpoint of a run with other settings "
+                f"({'; '.join(changed)}); resume with its settings (its config.yaml) "
+                "or start a new run in another directory (root_dir=... or hydra.run.dir=...)"
             )
         self.agent.load_state_dict(ckpt["agent"])
         self.replay.load_state_dict(ckpt["replay"])
