@@ -6,9 +6,11 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import torch
 
-from selfref.utils import keep_freed_memory
+from selfref.utils import first_non_finite, keep_freed_memory
 
 # Minor page faults per 1 MiB activation-sized tensor allocated, written and freed, in a fresh
 # process (this one's heap is the test runner's), after the first rounds have grown the heap.
@@ -43,3 +45,12 @@ def test_freed_activations_are_reused_without_page_faults() -> None:
 def test_a_users_own_malloc_settings_win(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
     assert keep_freed_memory() is False
+
+
+def test_first_non_finite_names_the_first_bad_leaf() -> None:
+    good = {"a": torch.ones(3), "b": [np.zeros(2), 1.5, None, "text"], "n": torch.arange(3)}
+    assert first_non_finite(good) is None
+    bad = {**good, "opt": {"state": {4: {"exp_avg_sq": torch.tensor([1.0, float("inf")])}}}}
+    assert first_non_finite(bad) == "opt.state.4.exp_avg_sq"
+    assert first_non_finite({"x": [np.array([np.nan])]}) == "x.0"
+    assert first_non_finite({"mean": float("nan")}) == "mean"

@@ -14,7 +14,7 @@ import torch
 from conftest import compose_cfg
 from helpers import kill_after_checkpoint_and_resume
 
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, NonFiniteError
 from selfref.train.workspace import Workspace, snapshot_path
 from selfref.utils import CorruptFileError, atomic_torch_save, verified_torch_load
 
@@ -174,6 +174,49 @@ def test_resume_with_changed_settings_is_refused_naming_them(tmp_path, tiny):
     pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true", torch_threads="2",
              checkpoint_every_frames="500")  # fmt: skip
     assert (ws.run_dir / "summary.json").exists()
+
+
+def test_an_absurd_learning_rate_stops_before_anything_non_finite_is_saved(tmp_path, tiny):
+    """ddpg.lr=1e6: the critic's Adam moments overflow within the first 1000 frames; the run
+    stops with one line and exit 1 instead of writing them into its checkpoint."""
+    args = ["pretrain", "agent=rnd", f"domain={MAZE}", "num_train_frames=6000",
+            "snapshots=[6000]", "checkpoint_every_frames=1000", "agent.rep_dim=16",
+            "ddpg.lr=1e6", f"root_dir={tmp_path}", *tiny]  # fmt: skip
+    proc = subprocess.run(_cli(*args), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("selfref: [pretrain point_mass_maze rnd s0] non-finite "), last
+    assert "at frame 1,000" in last and "no checkpoint had been written yet" in last
+    assert "Traceback" not in proc.stderr
+    run = tmp_path / "pretrain" / MAZE / "rnd" / "seed0"
+    assert not (run / "checkpoint.pt").exists() and not (run / "snapshots").exists()
+
+
+def test_a_non_finite_action_keeps_the_last_good_checkpoint(tmp_path, tiny, monkeypatch):
+    """Weights turned NaN after the checkpoint at frame 1000: the next action stops the run,
+    naming the quantity, the frame and that checkpoint, which is left as it was."""
+    from selfref.agents.ddpg import DDPG
+
+    update = DDPG.update
+
+    def poisoned(self, batch, step, reward_free):
+        metrics = update(self, batch, step, reward_free)
+        if step == 1500:
+            with torch.no_grad():
+                next(self.actor.parameters()).fill_(float("nan"))
+        return metrics
+
+    monkeypatch.setattr(DDPG, "update", poisoned)
+    with pytest.raises(NonFiniteError) as info:
+        pretrain(tmp_path, tiny, frames=3000, checkpoint_every_frames="1000")
+    run = tmp_path / "pretrain" / MAZE / "rnd" / "seed0"
+    message = str(info.value)
+    assert "non-finite action ([nan, nan]) at frame 1,500" in message, message
+    assert f"the last good checkpoint (frame 1,000) is kept: {run / 'checkpoint.pt'}" in message
+    ckpt = verified_torch_load(run / "checkpoint.pt", "", weights_only=False)
+    assert ckpt["counters"]["global_step"] == 1000
+    assert all(torch.isfinite(v).all() for v in ckpt["agent"]["actor"].values())
+    assert not (run / "snapshots").exists() and not (run / "summary.json").exists()
 
 
 def test_atomic_save_never_leaves_a_truncated_file(tmp_path, monkeypatch):

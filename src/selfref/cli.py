@@ -18,7 +18,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, RunStopped
 from selfref.utils import flush_denormals, keep_freed_memory
 
 CONFIG_PATH = str(Path(__file__).parent / "configs")
@@ -74,6 +74,9 @@ def _run(cfg: DictConfig) -> None:
     except ConfigError as exc:
         _remove_empty_dirs(run_dir, stop=Path(cfg.root_dir))
         _fail(str(exc))
+    except RunStopped as exc:  # non-finite values, a signal: what was kept is in the message
+        print(f"selfref: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(exc.exit_code) from None
 
 
 def _remove_empty_dirs(path: Path, stop: Path) -> None:

@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from selfref.cli import CONFIG_PATH
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, first_line
 from selfref.train.workspace import Workspace
 
 PRETRAIN_FRAMES = 10_000
@@ -57,8 +57,7 @@ def _workspace(cfg: DictConfig) -> Workspace:
 
 
 def _bad_override(exc: Exception) -> ConfigError:
-    text = str(exc).strip()
-    return ConfigError(f"bad demo override: {text.splitlines()[0] if text else type(exc).__name__}")
+    return ConfigError(f"bad demo override: {first_line(exc)}")
 
 
 def _label(sr: bool) -> str:

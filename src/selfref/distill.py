@@ -35,7 +35,7 @@ from torch import Tensor
 from selfref import envs
 from selfref.agents import DDPG, make_agent
 from selfref.agents.ddpg import Actor
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, first_line
 from selfref.sr import SRConfig
 from selfref.sr.memory import archive_size
 from selfref.train.workspace import CHECKPOINT_FORMAT, CHECKPOINT_NAME
@@ -150,8 +150,9 @@ def load_teacher(run_dir: str | Path, device: torch.device) -> Teacher:
     try:
         agent.load_state_dict(ckpt["agent"])
     except (RuntimeError, KeyError) as exc:  # saved by a version with other networks
-        first = str(exc).strip().splitlines()[0]
-        raise ConfigError(f"{path} does not fit this version's {cfg.agent.name}: {first}") from None
+        raise ConfigError(
+            f"{path} does not fit this version's {cfg.agent.name}: {first_line(exc)}"
+        ) from None
     if agent.method is not None:
         agent.method.start_finetune(seed_steps)  # the skill logic the run evaluated with
     return Teacher(run, cfg, agent, task, result, ckpt["replay"], step)

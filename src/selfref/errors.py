@@ -17,3 +17,21 @@ def check_range(
     if not inside:
         span = f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
         raise ConfigError(f"{name}={value!r} is invalid; valid range: {span}")
+
+
+class RunStopped(Exception):
+    """A run that stopped itself on purpose, with one line saying why and what was kept; the
+    exit status tells a scheduler what happened."""
+
+    exit_code = 1
+
+
+class NonFiniteError(RunStopped):
+    """A loss, action, reward or weight became NaN or infinite: stopped before it was saved."""
+
+
+def first_line(exc: BaseException, limit: int = 200) -> str:
+    """An exception's first message line (or its type's name), for a one-line error about an
+    error from a library whose exceptions share no base class."""
+    line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    return line if len(line) <= limit else line[: limit - 3] + "..."

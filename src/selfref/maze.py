@@ -43,7 +43,7 @@ from matplotlib.patches import Circle, Rectangle
 from omegaconf import DictConfig, OmegaConf
 
 from selfref.config import changed_settings
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, first_line
 from selfref.utils import verified_torch_load
 
 if TYPE_CHECKING:
@@ -531,7 +531,7 @@ def compose(config: str, overrides: list[str]) -> DictConfig:
         with _COMPOSE_LOCK, initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
             return hydra_compose(config_name=config, overrides=overrides)
     except (HydraException, OmegaConfBaseException) as exc:
-        raise ConfigError(f"bad override for selfref {config}: {exc}".splitlines()[0]) from None
+        raise ConfigError(f"bad override for selfref {config}: {first_line(exc)}") from None
 
 
 def check_extra(extra: Sequence[str]) -> None:
@@ -714,7 +714,7 @@ def run_all(plan: Plan) -> tuple[dict[tuple[bool, int], Path], Path]:
                 key = running.pop(job)
                 if job.exception() is not None and running:  # say so now, not when they end
                     print(
-                        f"selfref maze: {str(job.exception()).splitlines()[0]}; no new runs start, "
+                        f"selfref maze: {first_line(job.exception())}; no new runs start, "
                         f"waiting for the {len(running)} already going",
                         file=sys.stderr,
                         flush=True,

@@ -42,7 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs
 from selfref.cli import CONFIG_PATH, _fail, validate_overrides
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, first_line
 
 EXPERIMENT_DIR = Path(CONFIG_PATH) / "experiment"
 PHASES = ("pretrain", "finetune")
@@ -265,11 +265,6 @@ def _hydra() -> Iterator[None]:
         yield
 
 
-def _one_line(exc: Exception) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
-
-
 class _Composer:
     """Run configs by Hydra's compose, once per combination of config-group choices: a compose
     takes ~60 ms and the 1920-run finetune grid has 22 such combinations. The value overrides
@@ -394,7 +389,7 @@ def plan(experiment: str, overrides: Sequence[str] = ()) -> Plan:
                     seen[run.key] = run
                     runs.append(run)
             except (HydraException, OmegaConfBaseException) as exc:
-                raise ConfigError(f"{stage.name}: {_one_line(exc)}") from None
+                raise ConfigError(f"{stage.name}: {first_line(exc)}") from None
     return Plan(grid, stages, runs, [r for r in runs if not r.done])
 
 
@@ -506,7 +501,7 @@ def run_pool(
                 try:
                     code = future.result()
                 except Exception as exc:  # the runner itself broke (e.g. cannot start python)
-                    echo(f"[sweep] {run.command()}: {_one_line(exc)}")
+                    echo(f"[sweep] {run.command()}: {first_line(exc)}")
                     code = -1
                 if run.phase == "pretrain":
                     ended.add(run.key)
@@ -591,7 +586,7 @@ def slurm_params(phase: str, items: Sequence[str], root_dir: Path) -> dict[str, 
         try:
             override = parser.parse_override(item)
         except Exception as exc:
-            raise ConfigError(f"bad override hydra.launcher.{item}: {_one_line(exc)}") from None
+            raise ConfigError(f"bad override hydra.launcher.{item}: {first_line(exc)}") from None
         key, value = override.key_or_group, override.value()
         top, _, sub = key.partition(".")
         if top not in defaults:
@@ -640,7 +635,7 @@ def squeue_ids() -> set[str]:
             check=True,
         )
     except (OSError, subprocess.CalledProcessError) as exc:
-        raise ConfigError(f"cannot list the queued jobs with squeue: {_one_line(exc)}") from None
+        raise ConfigError(f"cannot list the queued jobs with squeue: {first_line(exc)}") from None
     return {line.strip() for line in out.stdout.splitlines() if line.strip()}
 
 
@@ -745,12 +740,12 @@ def _submit(sub: Submission, params: Mapping[str, Any], after_id: str | None) ->
         )
         executor.update_parameters(**_executor_kwargs(params, after_id))
     except (RuntimeError, ValueError) as exc:  # no srun here; a parameter sbatch refuses
-        raise ConfigError(f"cannot submit to Slurm: {_one_line(exc)}") from None
+        raise ConfigError(f"cannot submit to Slurm: {first_line(exc)}") from None
     cwd = os.getcwd()
     try:
         jobs = executor.submit_array([SlurmCommand(r.argv(), cwd) for r in sub.runs])
     except Exception as exc:  # sbatch refused it: submitit raises its own error types
-        raise ConfigError(f"sbatch refused a {sub.phase} array: {_one_line(exc)}") from None
+        raise ConfigError(f"sbatch refused a {sub.phase} array: {first_line(exc)}") from None
     return [str(job.job_id) for job in jobs]
 
 

@@ -6,6 +6,7 @@ import ctypes
 import hashlib
 import io
 import itertools
+import math
 import os
 import random
 import re
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, first_line
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -179,9 +180,7 @@ def verified_torch_load(path: str | os.PathLike[str], fix: str, weights_only: bo
     try:
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=weights_only)
     except Exception as exc:  # truncated or foreign: torch's errors share no base class
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        first = first if len(first) <= 100 else first[:97] + "..."
-        raise CorruptFileError(f"cannot read {path} ({first}); {fix}") from None
+        raise CorruptFileError(f"cannot read {path} ({first_line(exc, 100)}); {fix}") from None
 
 
 class RunLock:
@@ -272,3 +271,27 @@ def make_adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, fused=True)
     except (RuntimeError, ValueError):
         return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+def first_non_finite(tree: Any, prefix: str = "") -> str | None:
+    """The dotted name of the first floating-point tensor or array in a nested state dict that
+    holds a NaN or an infinity, or None: checked before anything is saved, so that no
+    checkpoint or snapshot ever holds one (the guard in `Workspace`)."""
+    if isinstance(tree, torch.Tensor):
+        bad = tree.is_floating_point() and not bool(torch.isfinite(tree).all())
+        return prefix.rstrip(".") if bad else None
+    if isinstance(tree, np.ndarray):
+        bad = np.issubdtype(tree.dtype, np.floating) and not np.isfinite(tree).all()
+        return prefix.rstrip(".") if bad else None
+    if isinstance(tree, float):
+        return None if math.isfinite(tree) else prefix.rstrip(".")
+    items: Any = ()
+    if isinstance(tree, dict):
+        items = tree.items()
+    elif isinstance(tree, list | tuple):
+        items = enumerate(tree)
+    for key, value in items:
+        found = first_non_finite(value, f"{prefix}{key}.")
+        if found is not None:
+            return found
+    return None

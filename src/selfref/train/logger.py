@@ -16,7 +16,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, first_line
 from selfref.utils import atomic_write_text
 
 
@@ -188,8 +188,7 @@ def start_wandb(run_dir: Path, project: str, group: str, name: str, config: dict
             dir=str(run_dir),
         )
     except Exception as exc:  # wandb's errors (no login, no network) share no base class
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise ConfigError(
-            f"use_wandb=true: W&B did not start ({first}); run `wandb login`, set "
+            f"use_wandb=true: W&B did not start ({first_line(exc)}); run `wandb login`, set "
             "WANDB_API_KEY, or WANDB_MODE=offline"
         ) from None

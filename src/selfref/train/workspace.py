@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from selfref import envs
 from selfref.agents import DDPG, check_agent, make_agent
 from selfref.config import changed_settings
-from selfref.errors import ConfigError, check_range
+from selfref.errors import ConfigError, NonFiniteError, check_range, first_line
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig
 from selfref.sr.memory import archive_size
@@ -37,6 +37,7 @@ from selfref.utils import (
     RunLock,
     atomic_torch_save,
     atomic_write_text,
+    first_non_finite,
     flush_denormals,
     keep_freed_memory,
     pick_device,
@@ -275,9 +276,8 @@ class Workspace:
             try:  # fail now, not at the first evaluation an hour in
                 self.video.render(self.eval_env)
             except Exception as exc:  # the GL libraries' errors have no common base
-                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
                 raise ConfigError(
-                    f"save_video: cannot render with MUJOCO_GL={backend}: {first}"
+                    f"save_video: cannot render with MUJOCO_GL={backend}: {first_line(exc)}"
                 ) from None
         agent_cfg: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
         method_kwargs = {k: v for k, v in agent_cfg.items() if k != "name"}
@@ -310,10 +310,10 @@ class Workspace:
             try:
                 self.agent.init_from_pretrained(self.snapshot["state"], **self.init)
             except RuntimeError as exc:  # e.g. another agent.* architecture switch
-                first = str(exc).strip().splitlines()[0]
                 raise ConfigError(
                     f"snapshot {self.snapshot_file} does not fit agent={self.agent_name} with "
-                    f"these agent.* settings (pretrain and finetune with the same ones): {first}"
+                    f"these agent.* settings (pretrain and finetune with the same ones): "
+                    f"{first_line(exc)}"
                 ) from None
         # Forgetting measures (selfref.train.forgetting): pretraining always tracks the mean
         # intrinsic return its snapshots carry; finetuning measures against it on request.
@@ -347,6 +347,7 @@ class Workspace:
         gc.freeze()
         self.next_eval_frame = 0
         self.last_eval: dict[str, Any] | None = None
+        self.checkpoint_frame: int | None = None  # of the checkpoint on disk, for the guard
 
     @property
     def global_frame(self) -> int:
@@ -362,7 +363,7 @@ class Workspace:
 
     def save_snapshot(self, frames: int) -> Path:
         path = self.snapshot_dir() / f"snapshot_{frames}.pt"
-        atomic_torch_save(
+        snapshot = self._finite(
             {
                 "format": SNAPSHOT_FORMAT,
                 "agent": self.agent_name,
@@ -377,19 +378,21 @@ class Workspace:
                 # The mean intrinsic return of the pretraining episodes so far (forgetting.py).
                 "intrinsic_return": self.intrinsic.mean if self.intrinsic is not None else None,
             },
-            path,
+            "snapshot",
         )
+        atomic_torch_save(snapshot, path)
         self.saved_snapshots.append(frames)
         return path
 
     def save_checkpoint(self) -> None:
         """Everything needed to continue as if never stopped; written at episode boundaries, so
         no mid-episode simulator state is needed (the env RNG reproduces the next reset)."""
+        agent = self._finite(self.agent.state_dict(), "checkpoint")
         atomic_torch_save(
             {
                 "format": CHECKPOINT_FORMAT,
                 "config": OmegaConf.to_container(self.cfg, resolve=True),
-                "agent": self.agent.state_dict(),
+                "agent": agent,
                 "replay": self.replay.state_dict(),
                 "counters": vars(self.counters).copy(),
                 "saved_snapshots": list(self.saved_snapshots),
@@ -411,6 +414,42 @@ class Workspace:
             },
             self.run_dir / CHECKPOINT_NAME,
         )
+        self.checkpoint_frame = self.global_frame
+
+    # ------------------------------------------------------------------- the non-finite guard
+    def _non_finite(self, what: str, value: object) -> NonFiniteError:
+        """Stop the run, keeping the last good checkpoint: every value is checked before it
+        reaches a checkpoint or snapshot, so that file never held a NaN."""
+        ckpt = self.run_dir / CHECKPOINT_NAME
+        if self.checkpoint_frame is not None and ckpt.exists():
+            kept = f"the last good checkpoint (frame {self.checkpoint_frame:,}) is kept: {ckpt}"
+        else:
+            kept = "no checkpoint had been written yet"
+        return NonFiniteError(
+            f"{self.tag} non-finite {what} ({value}) at frame {self.global_frame:,}; stopped "
+            f"before it reached a checkpoint or snapshot; {kept} (a lower ddpg.lr or other "
+            "settings need a new run directory)"
+        )
+
+    def _check_metrics(self, metrics: dict[str, float]) -> dict[str, float]:
+        for name, value in metrics.items():  # a few floats per update: ~1 µs
+            if not math.isfinite(value):
+                raise self._non_finite(name, value)
+        return metrics
+
+    def _check_action(self, action: np.ndarray) -> np.ndarray:
+        if not np.isfinite(action).all():
+            raise self._non_finite("action", action.tolist())
+        return action
+
+    def _finite(self, state: dict[str, Any], kind: str) -> dict[str, Any]:
+        """`state`, after checking that none of its weights, optimiser moments or statistics is
+        NaN or infinite: a gradient that overflowed leaves finite losses for one update, but
+        not finite weights."""
+        bad = first_non_finite(state)
+        if bad is not None:
+            raise self._non_finite(f"{bad} in the {kind} to be written", "nan or inf")
+        return state
 
     def load_checkpoint(self, path: Path) -> None:
         # On CPU: RNG states and numpy-backed state must be CPU tensors; modules and optimisers
@@ -450,6 +489,7 @@ class Workspace:
             torch.cuda.set_rng_state_all(rng["cuda"])
         self.env.set_rng_state(rng["env"])
         self.eval_env.set_rng_state(rng["eval_env"])
+        self.checkpoint_frame = self.global_frame
 
     # --------------------------------------------------------------------------------- phases
     def evaluate(self, final: bool = False) -> dict[str, Any]:
@@ -473,11 +513,13 @@ class Workspace:
                 action = self.agent.act(
                     time_step.observation, meta, self.counters.global_step, True, sr_keys=keys
                 )
-                time_step = self.eval_env.step(action)
+                time_step = self.eval_env.step(self._check_action(action))
                 if recording:
                     video.record(self.eval_env)  # type: ignore[union-attr]
                 total += time_step.reward
                 length += 1
+            if not math.isfinite(total):
+                raise self._non_finite("evaluation return", total)
             if recording:
                 path = video.save(self.global_frame)  # type: ignore[union-attr]
                 self.logger.add_video(path, self.global_frame)
@@ -597,19 +639,23 @@ class Workspace:
             t1 = clock()
             if self.drift is not None and agent.policy_acts(c.global_step):
                 self._measure_drift(time_step.observation, meta, keys.get("sr_keys"))
-            next_step = self.env.step(action)
+            next_step = self.env.step(self._check_action(action))
             t2 = clock()
+            if not math.isfinite(next_step.reward):
+                raise self._non_finite("task reward", next_step.reward)
             replay.add(
                 time_step.observation, action, next_step.reward, next_step.discount, **meta, **keys
             )
             if sr is not None:
                 self.logger.add_metrics(
-                    sr.record(
-                        time_step.observation,
-                        action,
-                        next_step.observation,
-                        next_step.reward,
-                        next_step.last(),
+                    self._check_metrics(  # the query module's PPO losses, when it updates
+                        sr.record(
+                            time_step.observation,
+                            action,
+                            next_step.observation,
+                            next_step.reward,
+                            next_step.last(),
+                        )
                     )
                 )
             if self.intrinsic is not None:
@@ -629,7 +675,8 @@ class Workspace:
                 t3 = clock()
                 batch = replay.sample(batch_size)
                 t4 = clock()
-                self.logger.add_metrics(agent.update(batch, c.global_step, self.pretrain))
+                metrics = self._check_metrics(agent.update(batch, c.global_step, self.pretrain))
+                self.logger.add_metrics(metrics)
                 timings["time/sample_ms"] = (t4 - t3) * 1e3
                 timings["time/update_ms"] = (clock() - t4) * 1e3
             self.logger.add_metrics(timings)
@@ -638,7 +685,7 @@ class Workspace:
                 if sr is not None:  # the final state's references (for n-step targets)
                     ids, _ = sr.retrieve(time_step.observation, meta.get("skill"), record=False)
                     keys = sr.transition_extras(ids)
-                    self.logger.add_metrics(sr.end_episode())
+                    self.logger.add_metrics(self._check_metrics(sr.end_episode()))
                 replay.end_episode(time_step.observation, **meta, **keys)
                 if method is not None:
                     method.observe_episode(meta, episode_reward)
@@ -725,7 +772,7 @@ class Workspace:
             kl = self.drift.end_episode()
             if kl is not None:
                 metrics["forget/kl"] = kl
-        self.logger.add_metrics(metrics)
+        self.logger.add_metrics(self._check_metrics(metrics))
 
     def _forgetting_result(self) -> dict[str, Any]:
         """The paper's policy-change pair: mean KL over finetuning, and the intrinsic return of
