@@ -62,6 +62,43 @@ def test_bad_types_and_ranges_give_one_line_errors(args, bad, choices, tmp_path)
     assert not any(tmp_path.iterdir())  # nothing written
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["pretrain", "seed=${nope}"], "seed=${nope}: Interpolation key 'nope' not found"),
+        (["finetune", "agent=ddpg", "ddpg.lr=${oc.env:SELFREF_NOPE}"],
+         "ddpg.lr=${oc.env:SELFREF_NOPE}: KeyError raised while resolving interpolation"),
+        (["pretrain", "unknownkey=3"],
+         "Could not override 'unknownkey'. To append to your config use +unknownkey=3"),
+    ],
+)  # fmt: skip
+def test_overrides_hydra_refuses_are_one_line_before_anything_is_made(
+    args, message, capsys, tmp_path
+):
+    with pytest.raises(SystemExit) as exc:
+        main([*args, f"root_dir={tmp_path}"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not any(tmp_path.iterdir())
+
+
+def test_an_unwritable_root_dir_is_one_line_before_anything_is_made(capsys, tmp_path):
+    (tmp_path / "file").write_text("")
+    roots = [tmp_path / "file" / "runs"]  # under a regular file
+    if Path("/proc/self").exists():
+        roots.append(Path("/proc/selfref-runs"))  # a file system that makes no directories
+    for root in roots:
+        with pytest.raises(SystemExit) as exc:
+            main(["pretrain", f"root_dir={root}"])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1, err
+        assert f"root_dir={root}: cannot create {root}/pretrain/walker/rnd/seed0" in err, err
+        assert "choose a writable root_dir" in err
+    assert [p.name for p in tmp_path.iterdir()] == ["file"]
+
+
 def test_usage_without_arguments(capsys):
     main([])
     assert "selfref pretrain agent=rnd domain=walker" in capsys.readouterr().out

@@ -198,6 +198,34 @@ def test_rng_state_round_trip_resets_identically(task: str) -> None:
     np.testing.assert_array_equal(resumed.reset().observation, first)
 
 
+@pytest.mark.parametrize(
+    "task",
+    ["walker_run", "quadruped_walk", "jaco_reach_top_left", "point_mass_maze_reach_top_left"],
+)
+def test_mid_episode_state_continues_the_episode_bit_for_bit(task: str) -> None:
+    """A stop signal's checkpoint: a fresh env (another seed) given the physics state and the
+    RNG state mid-episode steps exactly as the original, to the episode's end and the next
+    reset."""
+    actions = np.random.default_rng(0).uniform(-1, 1, (1000, envs.make(task, 0).action_dim))
+    env = envs.make(task, 3, action_repeat=2)
+    env.reset()
+    for action in actions[:37]:
+        env.step(action)
+    state, rng = env.get_state(), env.get_rng_state()
+    resumed = envs.make(task, 99, action_repeat=2)
+    resumed.set_state(state)
+    resumed.set_rng_state(rng)
+    t = 37
+    while True:
+        a, b = env.step(actions[t]), resumed.step(actions[t])
+        assert a.step_type == b.step_type and a.reward == b.reward, t
+        np.testing.assert_array_equal(a.observation, b.observation, err_msg=f"step {t}")
+        t += 1
+        if a.last():
+            break
+    np.testing.assert_array_equal(env.reset().observation, resumed.reset().observation)
+
+
 # --- walker_flip --------------------------------------------------------------------------------
 
 

@@ -11,7 +11,11 @@ import itertools
 import json
 import os
 import re
+import signal
+import subprocess
+import sys
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -553,6 +557,38 @@ def test_slurm_finetune_arrays_wait_on_the_job_writing_their_snapshot(tmp_path, 
     assert sorted(f["dependency"] for f in new.values() if "dependency" in f) == sorted(
         f"afterok:{j}" for j in pre_ids
     )
+
+
+def test_a_slurm_jobs_checkpoint_lets_the_run_checkpoint_then_requeues_it(tmp_path):
+    """What submitit calls on SIGUSR2 before a time limit: the run is told to stop, writes its
+    checkpoint and exits; the requeued command resumes it to the end."""
+    run = tmp_path / "pretrain" / "point_mass_maze" / "rnd" / "seed0"
+    argv = [sys.executable, "-m", "selfref", "pretrain", "agent=rnd", "domain=point_mass_maze",
+            "num_train_frames=5000", "snapshots=[5000]", "agent.rep_dim=16",
+            "checkpoint_every_frames=0", f"root_dir={tmp_path}", *TINY]  # fmt: skip
+    command = sweep.SlurmCommand(argv, str(tmp_path))
+    failure: list[BaseException] = []
+
+    def job() -> None:
+        try:
+            command()
+        except BaseException as exc:
+            failure.append(exc)
+
+    thread = threading.Thread(target=job)
+    thread.start()
+    deadline = time.monotonic() + 120
+    while not (run / "train.csv").exists() or not (run / "train.csv").read_text().count("\n") > 1:
+        assert time.monotonic() < deadline and thread.is_alive(), "the run did not start"
+        time.sleep(0.2)
+    requeued = command.checkpoint()
+    thread.join(timeout=60)
+    assert isinstance(failure[0], subprocess.CalledProcessError)
+    assert failure[0].returncode == 128 + signal.SIGUSR2
+    assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
+    assert requeued.function.argv == argv
+    requeued.function()  # the requeued job
+    assert json.loads((run / "summary.json").read_text())["pretrain_frames"] == 5000
 
 
 # --------------------------------------------------------------------------------------- errors

@@ -4,6 +4,7 @@ resume, snapshot checks."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,7 @@ import torch
 from conftest import compose_cfg
 from helpers import kill_after_checkpoint_and_resume
 
-from selfref.errors import ConfigError, NonFiniteError
+from selfref.errors import ConfigError, NonFiniteError, WriteFailed
 from selfref.train.workspace import Workspace, snapshot_path
 from selfref.utils import CorruptFileError, atomic_torch_save, verified_torch_load
 
@@ -217,6 +218,41 @@ def test_a_non_finite_action_keeps_the_last_good_checkpoint(tmp_path, tiny, monk
     assert ckpt["counters"]["global_step"] == 1000
     assert all(torch.isfinite(v).all() for v in ckpt["agent"]["actor"].values())
     assert not (run / "snapshots").exists() and not (run / "summary.json").exists()
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full (Linux)")
+def test_a_full_disk_stops_the_run_in_one_line_keeping_the_last_checkpoint(
+    tmp_path, tiny, monkeypatch
+):
+    """The second checkpoint is written to /dev/full (every write fails with ENOSPC, as on a
+    full disk): one line naming the file, and the first checkpoint is still whole."""
+    import tempfile as real_tempfile
+
+    from selfref import utils
+
+    calls = {"checkpoint.pt": 0}
+    mkstemp = real_tempfile.mkstemp
+
+    def full_on_second_checkpoint(prefix: str = "", suffix: str = "", dir=None):
+        fd, name = mkstemp(prefix=prefix, suffix=suffix, dir=dir)
+        if prefix == ".checkpoint.pt.":
+            calls["checkpoint.pt"] += 1
+            if calls["checkpoint.pt"] == 2:
+                os.close(fd)
+                return os.open("/dev/full", os.O_RDWR), name
+        return fd, name
+
+    monkeypatch.setattr(utils.tempfile, "mkstemp", full_on_second_checkpoint)
+    with pytest.raises(WriteFailed) as info:
+        pretrain(tmp_path, tiny, frames=3000, checkpoint_every_frames="1000")
+    run = tmp_path / "pretrain" / MAZE / "rnd" / "seed0"
+    message = str(info.value)
+    assert "\n" not in message
+    assert f"cannot write {run / 'checkpoint.pt'}: No space left on device" in message, message
+    assert "resumes from its last complete checkpoint (frame 1,000)" in message
+    ckpt = verified_torch_load(run / "checkpoint.pt", "", weights_only=False)
+    assert ckpt["counters"]["global_step"] == 1000
+    assert not list(run.glob(".*.tmp"))
 
 
 def test_atomic_save_never_leaves_a_truncated_file(tmp_path, monkeypatch):

@@ -18,7 +18,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from selfref.errors import ConfigError, RunStopped
+from selfref.errors import ConfigError, RunStopped, first_line
 from selfref.utils import flush_denormals, keep_freed_memory
 
 CONFIG_PATH = str(Path(__file__).parent / "configs")
@@ -77,6 +77,14 @@ def _run(cfg: DictConfig) -> None:
     except RunStopped as exc:  # non-finite values, a signal: what was kept is in the message
         print(f"selfref: {exc}", file=sys.stderr, flush=True)
         raise SystemExit(exc.exit_code) from None
+    except KeyboardInterrupt:  # a second Ctrl-C while the first one's checkpoint is written
+        print(
+            f"selfref: interrupted at once (a second Ctrl-C); {run_dir} resumes from its last "
+            "complete checkpoint, if it has one",
+            file=sys.stderr,
+            flush=True,
+        )
+        raise SystemExit(128 + 2) from None
 
 
 def _remove_empty_dirs(path: Path, stop: Path) -> None:
@@ -140,6 +148,41 @@ def validate_overrides(command: str, overrides: Sequence[str]) -> None:
                     "pretrain takes domain=<domain>, not task= "
                     "(it is reward-free on the domain's primal task)"
                 )
+
+
+def check_composed(command: str, overrides: Sequence[str]) -> None:
+    """Compose the run's config as Hydra will, before Hydra makes its run directory: an
+    override Hydra refuses, an interpolation that does not resolve (`seed=${nope}`) or a
+    root_dir that cannot be written is one line, with nothing created."""
+    import tempfile
+
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
+            cfg = compose(config_name=command, overrides=list(overrides))
+    except (HydraException, OmegaConfBaseException) as exc:
+        lines = str(exc).strip().splitlines()
+        hint = f" {lines[1]}" if len(lines) > 1 and lines[1].startswith("To append") else ""
+        raise ConfigError(f"bad override: {first_line(exc)}{hint}") from None
+    try:
+        OmegaConf.to_container(cfg, resolve=True)
+    except OmegaConfBaseException as exc:
+        key = getattr(exc, "full_key", None)
+        given = [o for o in overrides if key and o.lstrip("+").startswith(f"{key}=")]
+        where = f"{given[-1]}: " if given else f"{key}: " if key else ""
+        raise ConfigError(f"{where}{first_line(exc)}") from None
+    run_dir = Path(str(cfg.run_dir)).absolute()
+    existing = next(p for p in (run_dir, *run_dir.parents) if p.exists())
+    try:  # can a directory be made there? (root bypasses permission bits: try it)
+        Path(tempfile.mkdtemp(prefix=".selfref-", dir=existing)).rmdir()
+    except OSError as exc:
+        raise ConfigError(
+            f"root_dir={cfg.root_dir}: cannot create {run_dir} ({exc.strerror} in {existing}); "
+            "choose a writable root_dir"
+        ) from None
 
 
 DEMO_USAGE = """usage: selfref demo [key=value ...]
@@ -223,6 +266,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 f"unknown command {command!r}; valid choices: {', '.join([*COMMANDS, *TOOLS])}"
             )
         validate_overrides(command, rest)
+        if not any(arg.startswith("-") for arg in rest):  # not for Hydra's -m, --cfg, --help
+            check_composed(command, rest)
     except ConfigError as exc:
         _fail(str(exc))
     sys.argv = [f"selfref {command}", *rest]

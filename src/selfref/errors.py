@@ -35,3 +35,16 @@ def first_line(exc: BaseException, limit: int = 200) -> str:
     error from a library whose exceptions share no base class."""
     line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
     return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+class Preempted(RunStopped):
+    """A stop signal: the run checkpointed after its current step and exits with 128 + the
+    signal's number, as if the signal had ended it (what shells and schedulers expect)."""
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.exit_code = 128 + signum
+
+
+class WriteFailed(RunStopped):
+    """A full disk, a quota, a read-only or forbidden directory met while the run writes."""

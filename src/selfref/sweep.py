@@ -23,11 +23,13 @@ started by hand (resume from its checkpoint included). See docs/sweeps.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import getpass
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -536,19 +538,35 @@ def _cpu_count() -> int:
 # ------------------------------------------------------------------------------------------ slurm
 @dataclass
 class SlurmCommand:
-    """What a Slurm job runs: one run's `selfref` process. Submitit requeues a callable with a
-    `checkpoint` method when its job times out; the run then resumes from its checkpoint."""
+    """What a Slurm job runs: one run's `selfref` process. Before a time limit or a preemption
+    Slurm signals the job (SIGUSR2, submitit's `signal_delay_s` ahead); submitit then calls
+    `checkpoint` and requeues the job. `checkpoint` first lets the run write its own
+    checkpoint (it stops after its current step on SIGUSR2) and waits for it to exit, so the
+    requeued job resumes where this one stopped."""
 
     argv: list[str]
     cwd: str
+    #: How long `checkpoint` waits for the run to write its checkpoint and exit (submitit
+    #: signals 90 s before the time limit by default).
+    grace_s: float = 75.0
 
     def __call__(self) -> None:
-        subprocess.run(self.argv, cwd=self.cwd, check=True)
+        self._process = subprocess.Popen(self.argv, cwd=self.cwd)
+        code = self._process.wait()
+        if code != 0:
+            raise subprocess.CalledProcessError(code, self.argv)
 
     def checkpoint(self) -> Any:
         import submitit
 
-        return submitit.helpers.DelayedSubmission(self)
+        process = getattr(self, "_process", None)
+        if process is not None and process.poll() is None:
+            process.send_signal(signal.SIGUSR2)  # Slurm may have signalled it too: harmless
+            # Past the grace time it is requeued all the same, and resumes from its last
+            # periodic checkpoint.
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(timeout=self.grace_s)
+        return submitit.helpers.DelayedSubmission(SlurmCommand(self.argv, self.cwd, self.grace_s))
 
 
 @dataclass

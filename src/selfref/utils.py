@@ -10,9 +10,11 @@ import math
 import os
 import random
 import re
+import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -122,6 +124,24 @@ class CorruptFileError(ConfigError):
     """A checkpoint or snapshot that fails its checksum or cannot be read."""
 
 
+class _WholeWrites:
+    """A raw file whose `write` writes all it is given or raises: torch.save ignores the
+    count a raw write returns, which is short when a signal interrupts a large write."""
+
+    def __init__(self, raw: Any) -> None:
+        self.raw = raw
+
+    def write(self, data: Any) -> int:
+        view = memoryview(data).cast("B")
+        done = 0
+        while done < len(view):
+            done += self.raw.write(view[done:])
+        return done
+
+    def flush(self) -> None:
+        pass
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
     """torch.save with its checksum in the zip comment, to a temp file in the same directory,
     fsync, then rename: a killed run never leaves a truncated file under the final name, and a
@@ -130,9 +150,10 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w+b") as f:
-            torch.save(obj, f)
-            f.flush()
+        # Unbuffered: a failed write (a full disk) reaches torch.save as the OSError it is,
+        # which it passes on, rather than as a zip writer's position mismatch.
+        with os.fdopen(fd, "w+b", buffering=0) as f:
+            torch.save(obj, _WholeWrites(f))
             size = f.seek(0, os.SEEK_END)
             f.seek(size - 22)
             if f.read(4) != _EOCD:  # torch.save writes no comment: its record ends the file
@@ -147,10 +168,12 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
             comment = CHECKSUM_TAG + digest.hexdigest().encode()
             f.seek(size - 2)
             f.write(len(comment).to_bytes(2, "little") + comment)
-            f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, file_mode())
         os.replace(tmp, path)
+    except OSError as exc:  # named after the file it was writing, not the temp file
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -241,6 +264,9 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
             f.write(text)
         os.chmod(tmp, file_mode())
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -295,3 +321,39 @@ def first_non_finite(tree: Any, prefix: str = "") -> str | None:
         if found is not None:
             return found
     return None
+
+
+class StopRequest:
+    """SIGTERM, SIGUSR2 (what Slurm and submitit send before a preemption or time limit) and
+    SIGINT ask the run to stop after its current step, so that it can checkpoint first: the
+    handler only records the signal. Repeats are ignored while the run winds down (Slurm sends
+    SIGTERM after SIGUSR2), except a second SIGINT, which stops at once (Ctrl-C twice).
+    Handlers can only be installed from the main thread; elsewhere signals keep their
+    defaults."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum is not None else ""
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum is None:
+            self.signum = signum
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for name in ("SIGTERM", "SIGUSR2", "SIGINT"):
+                sig = getattr(signal, name, None)  # no SIGUSR2 on Windows
+                if sig is not None:
+                    self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()

@@ -11,6 +11,7 @@ import math
 from typing import Any, NamedTuple
 
 import dm_env
+import mujoco
 import numpy as np
 from dm_env import specs
 
@@ -159,6 +160,33 @@ class Env:
                 float(state["cached_gaussian"]),
             )
         )
+
+    def get_state(self) -> dict[str, Any]:
+        """The episode in progress, for a checkpoint taken mid-episode (on a stop signal):
+        MuJoCo's full integration state (positions, velocities, actuators, controls, the
+        solver's warm start, time) and the suite's step count."""
+        physics = self._env.physics
+        model, data = physics.model.ptr, physics.data.ptr
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(model, spec), np.float64)
+        mujoco.mj_getState(model, data, state, spec)
+        return {"physics": state, "step_count": getattr(self._env, "_step_count", None)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue the episode `get_state` saved. The reset sets up what an episode needs
+        outside the physics (composer's observation buffers and hooks); it draws from the
+        task RNG, so restore that (`set_rng_state`) afterwards."""
+        self._env.reset()
+        physics = self._env.physics
+        model, data = physics.model.ptr, physics.data.ptr
+        saved = np.asarray(state["physics"], np.float64)
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        if saved.shape != (mujoco.mj_stateSize(model, spec),):
+            raise ValueError(f"{self.task_name}: saved physics state of shape {saved.shape}")
+        mujoco.mj_setState(model, data, saved, spec)
+        mujoco.mj_forward(model, data)  # the derived quantities the next step starts from
+        if state.get("step_count") is not None:
+            self._env._step_count = int(state["step_count"])
 
     def __repr__(self) -> str:
         return (

@@ -346,6 +346,17 @@ class SelfReference:
             self.query.policy.load_state_dict(state["query"])
         self.memory.load_state_dict(state["memory"])
 
+    def eval_rng_states(self) -> dict[str, Any]:
+        """The generators evaluation draws from (an interrupted evaluation is rolled back)."""
+        return {
+            "eval_rng": self.eval_rng.bit_generator.state,
+            "eval_gen": self.eval_gen.get_state(),
+        }
+
+    def set_eval_rng_states(self, state: dict[str, Any]) -> None:
+        self.eval_rng.bit_generator.state = state["eval_rng"]
+        self.eval_gen.set_state(state["eval_gen"])
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "query": self.query.state_dict() if self.query is not None else None,
@@ -355,6 +366,9 @@ class SelfReference:
             "eval_gen": self.eval_gen.get_state(),
             "episodes": self.episodes,
             "query_episodes": self.query_episodes,
+            # The episode in progress (a stop signal checkpoints mid-episode).
+            "query_episode": self.query_episode,
+            "episode_states": list(self._episode_states),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -365,6 +379,8 @@ class SelfReference:
         self.eval_rng.bit_generator.state = state["eval_rng"]
         self.eval_gen.set_state(state["eval_gen"])
         self.episodes, self.query_episodes = state["episodes"], state["query_episodes"]
+        self.query_episode = bool(state.get("query_episode", False))
+        self._episode_states = list(state.get("episode_states", []))
 
 
 def ppo_iterations(query_steps: int, num_steps: int) -> int:

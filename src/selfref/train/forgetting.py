@@ -73,10 +73,12 @@ class IntrinsicReturn:
         return self.total / self.episodes if self.episodes else None
 
     def state_dict(self) -> dict[str, Any]:
-        return {"total": self.total, "episodes": self.episodes}
+        # The episode so far travels too: a stop signal checkpoints mid-episode.
+        return {"total": self.total, "episodes": self.episodes, "steps": list(self._steps)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.total, self.episodes = float(state["total"]), int(state["episodes"])
+        self._steps = list(state.get("steps", []))
 
 
 class PolicyDrift:
@@ -112,8 +114,16 @@ class PolicyDrift:
         return self.total / self.steps if self.steps else None
 
     def state_dict(self) -> dict[str, Any]:
-        # The frozen actor is the snapshot's, which the run reloads; only the sums travel.
-        return {"total": self.total, "steps": self.steps}
+        # The frozen actor is the snapshot's, which the run reloads; only the sums travel (the
+        # episode's too: a stop signal checkpoints mid-episode).
+        return {
+            "total": self.total,
+            "steps": self.steps,
+            "episode_total": self.episode_total,
+            "episode_steps": self.episode_steps,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.total, self.steps = float(state["total"]), int(state["steps"])
+        self.episode_total = float(state.get("episode_total", 0.0))
+        self.episode_steps = int(state.get("episode_steps", 0))

@@ -9,6 +9,7 @@ resumes from its latest checkpoint, and a finished run is left as it is.
 
 from __future__ import annotations
 
+import errno
 import gc
 import json
 import math
@@ -16,8 +17,9 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
+import dm_env
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -25,7 +27,15 @@ from omegaconf import DictConfig, OmegaConf
 from selfref import envs
 from selfref.agents import DDPG, check_agent, make_agent
 from selfref.config import changed_settings
-from selfref.errors import ConfigError, NonFiniteError, check_range, first_line
+from selfref.envs.wrapper import TimeStep
+from selfref.errors import (
+    ConfigError,
+    NonFiniteError,
+    Preempted,
+    WriteFailed,
+    check_range,
+    first_line,
+)
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig
 from selfref.sr.memory import archive_size
@@ -35,6 +45,7 @@ from selfref.train.logger import Logger, start_wandb
 from selfref.train.video import VIDEO_DIR, VideoRecorder, camera_for, check_save_video
 from selfref.utils import (
     RunLock,
+    StopRequest,
     atomic_torch_save,
     atomic_write_text,
     first_non_finite,
@@ -49,6 +60,10 @@ from selfref.utils import (
 SNAPSHOT_FORMAT = "selfref-snapshot/1"
 CHECKPOINT_FORMAT = "selfref-checkpoint/1"
 CHECKPOINT_NAME = "checkpoint.pt"
+#: OSErrors of writing that a run reports in one line (a full disk, a quota, permissions).
+WRITE_ERRNOS = frozenset(
+    {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM}
+)
 
 
 # ------------------------------------------------------------------------------------ snapshots
@@ -151,6 +166,10 @@ def _check_values(cfg: DictConfig) -> None:
 
 
 # ------------------------------------------------------------------------------------- the loop
+class _EvaluationStopped(Exception):
+    """A stop signal during an evaluation: the loop rolls it back and checkpoints."""
+
+
 @dataclass
 class Counters:
     global_step: int = 0
@@ -233,6 +252,7 @@ class Workspace:
                 "forgetting=true measures the change from a pretrained policy; "
                 f"agent={self.agent_name} finetunes from scratch (choose a URL method)"
             )
+        self.stop = StopRequest()  # SIGTERM/SIGUSR2/SIGINT: checkpoint after this step
         self.tag = (
             f"[{self.phase} {self.task if not self.pretrain else self.domain} "
             f"{self.run_name} s{cfg.seed}]"
@@ -348,6 +368,7 @@ class Workspace:
         self.next_eval_frame = 0
         self.last_eval: dict[str, Any] | None = None
         self.checkpoint_frame: int | None = None  # of the checkpoint on disk, for the guard
+        self.resume_episode: dict[str, Any] | None = None  # a mid-episode checkpoint's episode
 
     @property
     def global_frame(self) -> int:
@@ -384,9 +405,10 @@ class Workspace:
         self.saved_snapshots.append(frames)
         return path
 
-    def save_checkpoint(self) -> None:
-        """Everything needed to continue as if never stopped; written at episode boundaries, so
-        no mid-episode simulator state is needed (the env RNG reproduces the next reset)."""
+    def save_checkpoint(self, episode: dict[str, Any] | None = None) -> None:
+        """Everything needed to continue as if never stopped. Written at episode boundaries
+        (the env RNG reproduces the next reset), or on a stop signal mid-episode with the
+        `episode` in progress: the simulator's state and the loop's (`_episode_state`)."""
         agent = self._finite(self.agent.state_dict(), "checkpoint")
         atomic_torch_save(
             {
@@ -403,14 +425,8 @@ class Workspace:
                     "drift": self.drift.state_dict() if self.drift else None,
                     "at": self.forgetting_at,
                 },
-                "rng": {
-                    "torch": torch.get_rng_state(),
-                    "numpy": np.random.get_state(legacy=False),
-                    "python": random.getstate(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-                    "env": self.env.get_rng_state(),
-                    "eval_env": self.eval_env.get_rng_state(),
-                },
+                "rng": self._rng_states(),
+                "episode": episode,
             },
             self.run_dir / CHECKPOINT_NAME,
         )
@@ -429,6 +445,20 @@ class Workspace:
             f"{self.tag} non-finite {what} ({value}) at frame {self.global_frame:,}; stopped "
             f"before it reached a checkpoint or snapshot; {kept} (a lower ddpg.lr or other "
             "settings need a new run directory)"
+        )
+
+    def _write_failed(self, exc: OSError) -> WriteFailed:
+        """Every file is replaced atomically, so what the failed write would have replaced is
+        still whole: the run resumes from its last complete checkpoint."""
+        ckpt = self.run_dir / CHECKPOINT_NAME
+        fix = "free some space" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else "fix that"
+        if ckpt.exists() and self.checkpoint_frame is not None:
+            then = f"it resumes from its last complete checkpoint (frame {self.checkpoint_frame:,})"
+        else:
+            then = "it starts over (no checkpoint had been written yet)"
+        return WriteFailed(
+            f"{self.tag} cannot write {exc.filename or self.run_dir}: {exc.strerror}; "
+            f"{fix} and run the same command again: {then}"
         )
 
     def _check_metrics(self, metrics: dict[str, float]) -> dict[str, float]:
@@ -481,7 +511,24 @@ class Workspace:
         if self.drift is not None and probes.get("drift"):
             self.drift.load_state_dict(probes["drift"])
         self.forgetting_at = probes.get("at")
-        rng = ckpt["rng"]
+        self.resume_episode = ckpt.get("episode")
+        if self.resume_episode is not None:  # before the RNGs: the env's reset draws from one
+            self.env.set_state(self.resume_episode["env"])
+        self._set_rng_states(ckpt["rng"])
+        self.checkpoint_frame = self.global_frame
+
+    def _rng_states(self) -> dict[str, Any]:
+        return {
+            "torch": torch.get_rng_state(),
+            "numpy": np.random.get_state(legacy=False),
+            "python": random.getstate(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "env": self.env.get_rng_state(),
+            "eval_env": self.eval_env.get_rng_state(),
+            "sr_eval": self.sr.eval_rng_states() if self.sr is not None else None,
+        }
+
+    def _set_rng_states(self, rng: dict[str, Any]) -> None:
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
         random.setstate(rng["python"])
@@ -489,16 +536,20 @@ class Workspace:
             torch.cuda.set_rng_state_all(rng["cuda"])
         self.env.set_rng_state(rng["env"])
         self.eval_env.set_rng_state(rng["eval_env"])
-        self.checkpoint_frame = self.global_frame
+        if self.sr is not None and rng.get("sr_eval") is not None:
+            self.sr.set_eval_rng_states(rng["sr_eval"])
 
     # --------------------------------------------------------------------------------- phases
-    def evaluate(self, final: bool = False) -> dict[str, Any]:
+    def evaluate(self, final: bool = False, stoppable: bool = False) -> dict[str, Any]:
         """`num_eval_episodes` episodes with the mean action; with `save_video` the first is
-        rendered (`final`: this is the run's last evaluation, for `save_video=last`)."""
+        rendered (`final`: this is the run's last evaluation, for `save_video=last`).
+        `stoppable`: a stop signal ends it between episodes (`_EvaluationStopped`)."""
         returns, lengths = [], []
         meta = self.agent.method.init_meta() if self.agent.method is not None else {}
         video = self.video if self.save_video is True or final else None
         for episode in range(self.cfg.num_eval_episodes):
+            if stoppable and self.stop.signum is not None:
+                raise _EvaluationStopped
             time_step = self.eval_env.reset()
             recording = video is not None and episode == 0
             if recording:
@@ -551,7 +602,12 @@ class Workspace:
         lock = RunLock(self.run_dir)
         lock.acquire()  # one writer per run directory
         try:
-            return self._run()
+            with self.stop:  # from here a stop signal means: checkpoint after this step
+                return self._run()
+        except OSError as exc:
+            if exc.errno not in WRITE_ERRNOS:
+                raise
+            raise self._write_failed(exc) from None
         finally:
             lock.release()
             if [p.name for p in self.run_dir.iterdir()] == [RunLock.NAME]:  # refused in _build
@@ -612,19 +668,28 @@ class Workspace:
 
         if method is not None and not self.pretrain:
             method.start_finetune(seed_steps)
-        time_step = self.env.reset()
-        meta = method.init_meta() if method is not None else {}
-        episode_reward, episode_step = 0.0, 0
-        if sr is not None:
-            sr.begin_episode()
+        if self.resume_episode is not None:  # a stop signal's checkpoint, taken mid-episode
+            time_step, meta, episode_reward, episode_step = self._resumed_episode()
+        else:
+            time_step = self.env.reset()
+            meta = method.init_meta() if method is not None else {}
+            episode_reward, episode_step = 0.0, 0
+            if sr is not None:
+                sr.begin_episode()
         keys: dict[str, np.ndarray] = {}  # the SR key ids retrieved for the current state
         while self.global_frame < cfg.num_train_frames:
             if evaluating and self.global_frame >= self.next_eval_frame and episode_step == 0:
-                # The last evaluation: no episode starts at or past the next one's frame
-                # before the end, and `_finish` will not find one overdue.
-                self.evaluate(
-                    final=self.global_frame + cfg.eval_every_frames > cfg.num_train_frames
-                )
+                rng = self._rng_states()
+                try:
+                    # The last evaluation: no episode starts at or past the next one's frame
+                    # before the end, and `_finish` will not find one overdue.
+                    self.evaluate(
+                        final=self.global_frame + cfg.eval_every_frames > cfg.num_train_frames,
+                        stoppable=True,
+                    )
+                except _EvaluationStopped:  # redone on resume, from the same generators
+                    self._set_rng_states(rng)
+                    self._stop_now(time_step, meta, episode_reward, episode_step)
                 self.next_eval_frame = self.global_frame + cfg.eval_every_frames
             if method is not None:
                 meta = method.update_meta(meta, c.global_step, time_step)
@@ -717,6 +782,50 @@ class Workspace:
                 episode_reward, episode_step = 0.0, 0
                 if sr is not None:
                     sr.begin_episode()
+            if self.stop.signum is not None:
+                self._stop_now(time_step, meta, episode_reward, episode_step)
+
+    # ------------------------------------------------------------------- stopping on a signal
+    def _stop_now(
+        self,
+        time_step: TimeStep,
+        meta: dict[str, np.ndarray],
+        episode_reward: float,
+        episode_step: int,
+    ) -> NoReturn:
+        """Checkpoint the episode in progress, then stop: the step that was running when the
+        signal came has finished, so the run resumes exactly where it was."""
+        self.save_checkpoint(
+            episode={
+                "time_step": time_step._asdict() | {"step_type": int(time_step.step_type)},
+                "meta": dict(meta),
+                "reward": episode_reward,
+                "steps": episode_step,
+                "env": self.env.get_state(),
+                "meters": {k: list(v) for k, v in self.logger.meters.items()},
+            }
+        )
+        ckpt = self.run_dir / CHECKPOINT_NAME
+        raise Preempted(
+            f"{self.tag} stopped by {self.stop.name} at frame {self.global_frame:,}; "
+            f"checkpoint written to {ckpt}: run the same command again to resume from it",
+            int(self.stop.signum),  # type: ignore[arg-type]
+        )
+
+    def _resumed_episode(self) -> tuple[TimeStep, dict[str, np.ndarray], float, int]:
+        """The loop's state from a mid-episode checkpoint (the env's was set when loading)."""
+        episode, self.resume_episode = self.resume_episode, None
+        assert episode is not None
+        ts = episode["time_step"]
+        time_step = TimeStep(
+            dm_env.StepType(ts["step_type"]),
+            float(ts["reward"]),
+            float(ts["discount"]),
+            np.asarray(ts["observation"], np.float32),
+        )
+        for key, (total, count) in episode["meters"].items():
+            self.logger.meters[key] = [total, count]
+        return time_step, dict(episode["meta"]), float(episode["reward"]), int(episode["steps"])
 
     def _measure_drift(
         self, obs: np.ndarray, meta: dict[str, np.ndarray], sr_keys: np.ndarray | None
