@@ -54,12 +54,12 @@ def test_bad_types_and_ranges_give_one_line_errors(args, bad, choices, tmp_path)
     """Refused inside the run (Hydra has made its directory, named after the seed, by then):
     one line, exit 2, and the directory removed again. A fresh process each: Hydra's job
     logging set up in this one would outlive the capture it wrote to."""
-    out = run_cli(*args, f"root_dir={tmp_path}")
+    out = run_cli(*args, f"root_dir={tmp_path / 'runs'}")
     assert out.returncode == 2
     err = out.stderr.strip()
     assert len(err.splitlines()) == 1, err
     assert err.startswith("selfref: error:") and bad in err and choices in err
-    assert not any(tmp_path.iterdir())  # nothing written
+    assert not any(tmp_path.iterdir())  # nothing written, not even the new root_dir
 
 
 @pytest.mark.parametrize(
@@ -150,7 +150,9 @@ def test_cli_pretrain_finetune_and_errors_end_to_end(tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip().splitlines() == [
         f"selfref: error: snapshot {snap} was pretrained with domain=point_mass_maze, not "
-        "domain=walker; finetune with domain=point_mass_maze or choose another snapshot"
+        "domain=walker; finetune on one of its tasks (point_mass_maze_reach_top_left, "
+        "point_mass_maze_reach_top_right, point_mass_maze_reach_bottom_left, "
+        "point_mass_maze_reach_bottom_right) or choose another snapshot"
     ]
     assert not (tmp_path / "finetune/walker_run").exists()
 

@@ -71,8 +71,8 @@ def _run(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         Workspace(cfg, run_dir).run()
-    except ConfigError as exc:
-        _remove_empty_dirs(run_dir, stop=Path(cfg.root_dir))
+    except ConfigError as exc:  # undo what Hydra made: up to what existed before it ran
+        _remove_empty_dirs(run_dir, stop=_existed_before or Path(cfg.root_dir))
         _fail(str(exc))
     except RunStopped as exc:  # non-finite values, a signal: what was kept is in the message
         print(f"selfref: {exc}", file=sys.stderr, flush=True)
@@ -85,6 +85,10 @@ def _run(cfg: DictConfig) -> None:
             flush=True,
         )
         raise SystemExit(128 + 2) from None
+
+
+#: The run directory's nearest ancestor that existed before Hydra made the run directory.
+_existed_before: Path | None = None
 
 
 def _remove_empty_dirs(path: Path, stop: Path) -> None:
@@ -174,8 +178,10 @@ def check_composed(command: str, overrides: Sequence[str]) -> None:
         given = [o for o in overrides if key and o.lstrip("+").startswith(f"{key}=")]
         where = f"{given[-1]}: " if given else f"{key}: " if key else ""
         raise ConfigError(f"{where}{first_line(exc)}") from None
+    global _existed_before
     run_dir = Path(str(cfg.run_dir)).absolute()
     existing = next(p for p in (run_dir, *run_dir.parents) if p.exists())
+    _existed_before = existing
     try:  # can a directory be made there? (root bypasses permission bits: try it)
         Path(tempfile.mkdtemp(prefix=".selfref-", dir=existing)).rmdir()
     except OSError as exc:

@@ -225,12 +225,18 @@ class Report:
 
 
 # ---------------------------------------------------------------------------------- collecting
+#: Larger returns than any episode can earn (1000 steps, rewards in [0, 1]) by a wide margin.
+MAX_SCORE = 1e6
+
+
 def _parse_result(path: Path) -> Result:
     """One result.json → Result; ValueError with the reason when it is not a usable result."""
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"not valid JSON ({exc})") from None
+    except RecursionError:
+        raise ValueError("nested too deeply to be a result") from None
     if not isinstance(data, dict):
         raise ValueError("not a JSON object")
 
@@ -258,8 +264,10 @@ def _parse_result(path: Path) -> Result:
     seed = need("seed", int)
     frames = need("pretrain_frames", int)
     score = need("score", (int, float))
-    if not math.isfinite(score):
-        raise ValueError(f"'score' is {score!r}")
+    # An episode return: at most 1000 steps of rewards in [0, 1] in every URLB task. Far past
+    # that is a broken file, and would overflow the statistics into "± inf".
+    if not math.isfinite(score) or abs(score) > MAX_SCORE:
+        raise ValueError(f"'score' is {score!r} (valid: a finite return within ±{MAX_SCORE:g})")
     group = Group(agent, sr, (sr_mode or "query") if sr else None, frames, variant_of(data))
     forgetting = data.get("forgetting")
     forgetting = forgetting if isinstance(forgetting, dict) else None

@@ -106,9 +106,15 @@ def load_snapshot(
         raise ConfigError(f"{path} is not a selfref snapshot (expected format {SNAPSHOT_FORMAT})")
     for key, want in (("agent", agent), ("domain", domain), ("hidden_dim", hidden_dim)):
         if snap[key] != want:
+            setting = "ddpg.hidden_dim" if key == "hidden_dim" else key
+            fix = (  # finetune names its domain through the task
+                f"finetune on one of its tasks ({', '.join(envs.TASKS[snap[key]])})"
+                if key == "domain" and snap[key] in envs.TASKS
+                else f"finetune with {setting}={snap[key]}"
+            )
             raise ConfigError(
                 f"snapshot {path} was pretrained with {key}={snap[key]}, not {key}={want}; "
-                f"finetune with {key}={snap[key]} or choose another snapshot"
+                f"{fix} or choose another snapshot"
             )
     saved = snap.get("sr") or None
     want_sr = sr is not None and sr.enabled
