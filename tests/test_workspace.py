@@ -402,10 +402,22 @@ def test_snapshot_round_trip_restores_pretrained_networks(tmp_path, tiny):
         ("ddpg.batch_size=-4", r"ddpg.batch_size=-4 is invalid"),
         ("replay.discount=1.5", r"replay.discount=1.5 is invalid; valid range: \(0, 1\]"),
         ("matmul_precision=fast", r"'fast'; valid choices: highest, high, medium"),
+        ("device=tpu", r"device='tpu' is invalid; valid choices: auto, cpu, cuda, cuda:<index>"),
+        ("snapshots=[abc]", r"snapshots=\['abc'\] is invalid; valid values: a list of frame"),
+        ("snapshots=5", r"snapshots=5 is invalid"),
+        ("agent=diayn agent.skill_dim=0", r"agent.skill_dim=0 is invalid; valid values: integers"),
+        ("agent=rnd agent.rep_dim=2.5", r"agent.rep_dim=2.5 is invalid; valid values: integers"),
+        ("agent=cic agent.temperature=-1", r"agent.temperature=-1 is invalid; valid range: \(0,"),
+        ("agent=icm agent.icm_scale=nan", r"agent.icm_scale=nan is invalid; valid range"),
+        ("agent=apt agent.knn_avg=1", r"agent.knn_avg=1 is invalid; valid values: true, false"),
+        ("agent=proto agent.predictor_target_tau=2", r"valid range: \(0, 1\]"),
     ],
 )
 def test_bad_numbers_are_refused_before_anything_is_written(tmp_path, tiny, override, message):
-    cfg = compose_cfg("finetune", ["agent=ddpg", f"task={TASK}", *tiny, override])
+    """In the constructor, before the check for a finished run: a bad value is refused even
+    where a finished run's directory would have been reused."""
+    *agent, override = override.split(" ")
+    cfg = compose_cfg("finetune", [*(agent or ["agent=ddpg"]), f"task={TASK}", *tiny, override])
     with pytest.raises(ConfigError, match=message):
         Workspace(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()

@@ -25,7 +25,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs
-from selfref.agents import DDPG, check_agent, make_agent
+from selfref.agents import DDPG, check_agent, check_method_settings, make_agent
 from selfref.config import changed_settings
 from selfref.envs.wrapper import TimeStep
 from selfref.errors import (
@@ -48,6 +48,7 @@ from selfref.utils import (
     StopRequest,
     atomic_torch_save,
     atomic_write_text,
+    check_device,
     first_non_finite,
     flush_denormals,
     keep_freed_memory,
@@ -154,6 +155,16 @@ def _check_values(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key, default=0)
         if not isinstance(value, int) or isinstance(value, bool) or value < 0:
             raise ConfigError(f"{key}={value!r} is invalid; valid values: integers >= 0")
+    snapshots = OmegaConf.select(cfg, "snapshots", default=[])
+    if (not OmegaConf.is_list(snapshots) and not isinstance(snapshots, list)) or not all(
+        isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in snapshots
+    ):
+        shown = OmegaConf.to_container(snapshots) if OmegaConf.is_config(snapshots) else snapshots
+        raise ConfigError(
+            f"snapshots={shown!r} is invalid; valid values: a list of frame counts >= 1, "
+            "e.g. [100000,500000]"
+        )
+    check_device(cfg.device)
     if cfg.phase == "finetune":
         value = cfg.num_eval_episodes  # the score is their mean: none would make it NaN
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -196,6 +207,8 @@ class Workspace:
         _check_values(cfg)  # types and ranges first: seed=abc must not reach a file name
         self.agent_name: str = cfg.agent.name
         check_agent(self.agent_name, pretrain=self.pretrain)
+        settings: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
+        check_method_settings(self.agent_name, {k: v for k, v in settings.items() if k != "name"})
         if self.pretrain:
             if cfg.domain not in envs.DOMAINS:
                 raise ConfigError(
