@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfref.utils import first_non_finite, keep_freed_memory
+from selfref.utils import StopRequest, first_non_finite, keep_freed_memory
 
 # Minor page faults per 1 MiB activation-sized tensor allocated, written and freed, in a fresh
 # process (this one's heap is the test runner's), after the first rounds have grown the heap.
@@ -54,3 +55,15 @@ def test_first_non_finite_names_the_first_bad_leaf() -> None:
     assert first_non_finite(bad) == "opt.state.4.exp_avg_sq"
     assert first_non_finite({"x": [np.array([np.nan])]}) == "x.0"
     assert first_non_finite({"mean": float("nan")}) == "mean"
+
+
+def test_stop_request_records_the_first_signal_and_a_second_ctrl_c_stops_at_once() -> None:
+    before = signal.getsignal(signal.SIGTERM)
+    with StopRequest() as stop:
+        os.kill(os.getpid(), signal.SIGUSR2)
+        assert stop.signum == signal.SIGUSR2 and stop.name == "SIGUSR2"
+        os.kill(os.getpid(), signal.SIGTERM)  # Slurm's SIGTERM after its SIGUSR2: ignored
+        assert stop.signum == signal.SIGUSR2
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while stopping: at once
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers put back
