@@ -178,15 +178,17 @@ def test_resume_with_changed_settings_is_refused_naming_them(tmp_path, tiny):
 
 
 def test_an_absurd_learning_rate_stops_before_anything_non_finite_is_saved(tmp_path, tiny):
-    """ddpg.lr=1e6: the critic's Adam moments overflow within the first 1000 frames; the run
-    stops with one line and exit 1 instead of writing them into its checkpoint."""
+    """ddpg.lr=1e6: the critic's Adam second moment overflows within the first episode while
+    the losses stay finite; the episode's check stops the run with one line and exit 1, long
+    before its first checkpoint (at the default 100k frames) or snapshot."""
     args = ["pretrain", "agent=rnd", f"domain={MAZE}", "num_train_frames=6000",
-            "snapshots=[6000]", "checkpoint_every_frames=1000", "agent.rep_dim=16",
-            "ddpg.lr=1e6", f"root_dir={tmp_path}", *tiny]  # fmt: skip
+            "snapshots=[6000]", "agent.rep_dim=16", "ddpg.lr=1e6", f"root_dir={tmp_path}",
+            *tiny]  # fmt: skip
     proc = subprocess.run(_cli(*args), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("selfref: [pretrain point_mass_maze rnd s0] non-finite "), last
+    assert "critic_opt.state.4.exp_avg_sq among the weights and optimiser moments" in last
     assert "at frame 1,000" in last and "no checkpoint had been written yet" in last
     assert "Traceback" not in proc.stderr
     run = tmp_path / "pretrain" / MAZE / "rnd" / "seed0"

@@ -418,7 +418,7 @@ class Workspace:
                 # The mean intrinsic return of the pretraining episodes so far (forgetting.py).
                 "intrinsic_return": self.intrinsic.mean if self.intrinsic is not None else None,
             },
-            "snapshot",
+            "in the snapshot to be written",
         )
         atomic_torch_save(snapshot, path)
         self.saved_snapshots.append(frames)
@@ -428,7 +428,7 @@ class Workspace:
         """Everything needed to continue as if never stopped. Written at episode boundaries
         (the env RNG reproduces the next reset), or on a stop signal mid-episode with the
         `episode` in progress: the simulator's state and the loop's (`_episode_state`)."""
-        agent = self._finite(self.agent.state_dict(), "checkpoint")
+        agent = self._finite(self.agent.state_dict(), "in the checkpoint to be written")
         atomic_torch_save(
             {
                 "format": CHECKPOINT_FORMAT,
@@ -491,13 +491,29 @@ class Workspace:
             raise self._non_finite("action", action.tolist())
         return action
 
-    def _finite(self, state: dict[str, Any], kind: str) -> dict[str, Any]:
+    def _learned_state(self) -> dict[str, Any]:
+        """What the updates change (weights, Adam moments, the methods' statistics), by
+        reference: checked each episode, so an optimiser moment that overflowed while the
+        losses stay finite (`ddpg.lr=1e6`) stops the run within an episode."""
+        agent = self.agent
+        state: dict[str, Any] = {
+            name: getattr(agent, name).state_dict()
+            for name in ("actor", "critic", "critic_target", "actor_opt", "critic_opt")
+        }
+        if agent.method is not None:
+            state["method"] = agent.method.full_state_dict()
+        if self.sr is not None and self.sr.query is not None:
+            query = self.sr.query
+            state["sr_query"] = {"policy": query.policy.state_dict(), "opt": query.opt.state_dict()}
+        return state
+
+    def _finite(self, state: dict[str, Any], where: str) -> dict[str, Any]:
         """`state`, after checking that none of its weights, optimiser moments or statistics is
         NaN or infinite: a gradient that overflowed leaves finite losses for one update, but
         not finite weights."""
         bad = first_non_finite(state)
         if bad is not None:
-            raise self._non_finite(f"{bad} in the {kind} to be written", "nan or inf")
+            raise self._non_finite(f"{bad} {where}", "nan or inf")
         return state
 
     def load_checkpoint(self, path: Path) -> None:
@@ -790,6 +806,7 @@ class Workspace:
                     },
                 )
                 self.logger.console("train", frame, row)
+                self._finite(self._learned_state(), "among the weights and optimiser moments")
                 while pending_snapshots and frame >= pending_snapshots[0]:
                     path = self.save_snapshot(pending_snapshots.pop(0))
                     print(f"{self.tag} saved snapshot {path}", flush=True)
