@@ -55,6 +55,11 @@ def test_first_non_finite_names_the_first_bad_leaf() -> None:
     assert first_non_finite(bad) == "opt.state.4.exp_avg_sq"
     assert first_non_finite({"x": [np.array([np.nan])]}) == "x.0"
     assert first_non_finite({"mean": float("nan")}) == "mean"
+    deep = torch.zeros(1000, 100)
+    deep[537, 42] = float("nan")
+    assert first_non_finite({"w": torch.ones(3), "v": deep}) == "v"
+    assert first_non_finite({"h": torch.tensor([1.0, -float("inf")], dtype=torch.float16)}) == "h"
+    assert first_non_finite({"empty": torch.zeros(0)}) is None
 
 
 def test_stop_request_records_the_first_signal_and_a_second_ctrl_c_stops_at_once() -> None:
