@@ -403,7 +403,11 @@ class Workspace:
 
     def save_snapshot(self, frames: int) -> Path:
         path = self.snapshot_dir() / f"snapshot_{frames}.pt"
-        snapshot = self._finite(
+        self._finite(self._learned_state(), "in the snapshot to be written")
+        mean = self.intrinsic.mean if self.intrinsic is not None else None
+        if mean is not None and not math.isfinite(mean):
+            raise self._non_finite("mean intrinsic return in the snapshot to be written", mean)
+        atomic_torch_save(
             {
                 "format": SNAPSHOT_FORMAT,
                 "agent": self.agent_name,
@@ -416,11 +420,10 @@ class Workspace:
                 "sr": self.sr_cfg.to_dict() if self.sr_cfg.enabled else False,
                 "state": self.agent.snapshot_state_dict(),
                 # The mean intrinsic return of the pretraining episodes so far (forgetting.py).
-                "intrinsic_return": self.intrinsic.mean if self.intrinsic is not None else None,
+                "intrinsic_return": mean,
             },
-            "in the snapshot to be written",
+            path,
         )
-        atomic_torch_save(snapshot, path)
         self.saved_snapshots.append(frames)
         return path
 
@@ -428,7 +431,8 @@ class Workspace:
         """Everything needed to continue as if never stopped. Written at episode boundaries
         (the env RNG reproduces the next reset), or on a stop signal mid-episode with the
         `episode` in progress: the simulator's state and the loop's (`_episode_state`)."""
-        agent = self._finite(self.agent.state_dict(), "in the checkpoint to be written")
+        self._finite(self._learned_state(), "in the checkpoint to be written")
+        agent = self.agent.state_dict()
         atomic_torch_save(
             {
                 "format": CHECKPOINT_FORMAT,
@@ -492,29 +496,33 @@ class Workspace:
         return action
 
     def _learned_state(self) -> dict[str, Any]:
-        """What the updates change (weights, Adam moments, the methods' statistics), by
-        reference: checked each episode, so an optimiser moment that overflowed while the
-        losses stay finite (`ddpg.lr=1e6`) stops the run within an episode."""
+        """What gradient steps change: every network's parameters and every optimiser's state
+        (by reference). Checked at each episode's end and before each save, so that an Adam
+        moment that overflowed while the losses stay finite (`ddpg.lr=1e6`) stops the run
+        within an episode. Buffers are left out: some hold sentinels (CIC's best return of
+        the skill search starts at -inf, SMM's untried skills are NaN), and the statistics
+        among them reach the rewards, which are checked each update."""
         agent = self.agent
         state: dict[str, Any] = {
-            name: getattr(agent, name).state_dict()
-            for name in ("actor", "critic", "critic_target", "actor_opt", "critic_opt")
+            name: dict(getattr(agent, name).named_parameters())
+            for name in ("actor", "critic", "critic_target")
         }
+        state["actor_opt"] = agent.actor_opt.state_dict()
+        state["critic_opt"] = agent.critic_opt.state_dict()
         if agent.method is not None:
-            state["method"] = agent.method.full_state_dict()
+            state["method"] = dict(agent.method.named_parameters())
+            state["method_opt"] = {k: o.state_dict() for k, o in agent.method.optimizers().items()}
         if self.sr is not None and self.sr.query is not None:
             query = self.sr.query
-            state["sr_query"] = {"policy": query.policy.state_dict(), "opt": query.opt.state_dict()}
+            state["sr_query"] = dict(query.policy.named_parameters())
+            state["sr_query_opt"] = query.opt.state_dict()
         return state
 
-    def _finite(self, state: dict[str, Any], where: str) -> dict[str, Any]:
-        """`state`, after checking that none of its weights, optimiser moments or statistics is
-        NaN or infinite: a gradient that overflowed leaves finite losses for one update, but
-        not finite weights."""
+    def _finite(self, state: dict[str, Any], where: str) -> None:
+        """Stop unless every tensor in `state` is finite."""
         bad = first_non_finite(state)
         if bad is not None:
             raise self._non_finite(f"{bad} {where}", "nan or inf")
-        return state
 
     def load_checkpoint(self, path: Path) -> None:
         # On CPU: RNG states and numpy-backed state must be CPU tensors; modules and optimisers
