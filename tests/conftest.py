@@ -11,7 +11,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from selfref.cli import CONFIG_PATH
+from selfref.config import CONFIG_PATH
 
 # Plain asserts in the shared test helpers get pytest's detailed failure messages too.
 pytest.register_assert_rewrite("helpers")

@@ -22,7 +22,7 @@ from helpers import (
 
 from selfref.agents.aps import APS
 from selfref.agents.ddpg import DDPG
-from selfref.cli import CONFIG_PATH
+from selfref.config import CONFIG_PATH
 from selfref.replay import Batch, ReplayBuffer
 
 OBS, ACT, B, SF = 5, 3, 32, 10

@@ -23,7 +23,7 @@ from helpers import (
 
 from selfref.agents.cic import CIC, cic_cpc_loss, cpc_loss
 from selfref.agents.ddpg import DDPG
-from selfref.cli import CONFIG_PATH
+from selfref.config import CONFIG_PATH
 from selfref.errors import ConfigError
 from selfref.replay import Batch
 

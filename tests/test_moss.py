@@ -21,7 +21,7 @@ from helpers import (
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.moss import MOSS
-from selfref.cli import CONFIG_PATH
+from selfref.config import CONFIG_PATH
 from selfref.errors import ConfigError
 from selfref.replay import Batch
 

@@ -25,7 +25,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from selfref import sweep
-from selfref.cli import CONFIG_PATH
+from selfref.config import CONFIG_PATH, hydra_context
 from selfref.errors import ConfigError
 
 #: The paper's ten URL methods, its three URLB domains and their twelve tasks, listed by hand.
@@ -316,7 +316,7 @@ def test_runs_that_share_a_directory_but_not_a_config_are_refused(tmp_path):
     same_dir = ["agent=rnd", "domain=walker", f"root_dir={tmp_path}"]
     a = sweep.Run("a", "pretrain", tuple(same_dir), tmp_path, tmp_path)
     b = sweep.Run("b", "pretrain", (*same_dir, "ddpg.hidden_dim=1024"), tmp_path, tmp_path)
-    with sweep._hydra(), pytest.raises(ConfigError, match="differ in ddpg"):
+    with hydra_context(), pytest.raises(ConfigError, match="differ in ddpg"):
         sweep._check_same(a, b)
 
 

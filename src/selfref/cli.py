@@ -16,29 +16,12 @@ os.environ.setdefault("HYDRA_FULL_ERROR", "0")
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from selfref.errors import ConfigError, RunStopped, first_line
+from selfref import config
+from selfref.config import CONFIG_PATH, validate_overrides
+from selfref.errors import ConfigError, RunStopped, fail
 from selfref.utils import flush_denormals, keep_freed_memory
-
-CONFIG_PATH = str(Path(__file__).parent / "configs")
-
-OmegaConf.register_new_resolver(
-    "pt_frames", lambda agent, ts: 0 if agent == "ddpg" else ts, replace=True
-)
-
-
-def _run_name(agent: str, sr: DictConfig) -> str:
-    """`<agent>`, or with Self-Reference `<agent>_sr[-<mode>][-<setting><value>…]`."""
-    from selfref.sr import SRConfig
-
-    try:
-        return agent + SRConfig.from_dict(OmegaConf.to_container(sr)).tag  # type: ignore[arg-type]
-    except (ConfigError, TypeError):
-        return agent + "_sr-invalid"  # the workspace refuses the run with the precise error
-
-
-OmegaConf.register_new_resolver("run_name", _run_name, replace=True)
 
 USAGE = """usage: selfref <command> [key=value ...]
 
@@ -56,11 +39,6 @@ Hydra options work as usual: --help, --cfg job, -m (multirun), hydra.run.dir=...
 """
 
 
-def _fail(message: str) -> None:
-    print(f"selfref: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
 def _run(cfg: DictConfig) -> None:
     import logging
 
@@ -73,7 +51,7 @@ def _run(cfg: DictConfig) -> None:
         Workspace(cfg, run_dir).run()
     except ConfigError as exc:  # undo what Hydra made: up to what existed before it ran
         _remove_empty_dirs(run_dir, stop=_existed_before or Path(cfg.root_dir))
-        _fail(str(exc))
+        fail(str(exc))
     except RunStopped as exc:  # non-finite values, a signal: what was kept is in the message
         print(f"selfref: {exc}", file=sys.stderr, flush=True)
         raise SystemExit(exc.exit_code) from None
@@ -89,6 +67,16 @@ def _run(cfg: DictConfig) -> None:
 
 #: The run directory's nearest ancestor that existed before Hydra made the run directory.
 _existed_before: Path | None = None
+
+
+def _check_composed(command: str, overrides: Sequence[str]) -> None:
+    """Compose the run's config as Hydra will, before Hydra makes its run directory: an
+    override Hydra refuses, an interpolation that does not resolve (`seed=${nope}`) or a
+    root_dir that cannot be written is one line, with nothing created."""
+    global _existed_before
+    cfg = config.compose(command, overrides)
+    config.resolve(cfg, overrides)
+    _existed_before = config.check_writable(cfg)
 
 
 def _remove_empty_dirs(path: Path, stop: Path) -> None:
@@ -111,84 +99,6 @@ def pretrain_app(cfg: DictConfig) -> None:
 @hydra.main(config_path=CONFIG_PATH, config_name="finetune", version_base="1.3")
 def finetune_app(cfg: DictConfig) -> None:
     _run(cfg)
-
-
-def _values(override: str) -> tuple[str, list[str]] | None:
-    """`key=v` or a sweep `key=a,b` → (key, values); None for anything else."""
-    if "=" not in override or override.startswith(("~", "hydra.", "-")):
-        return None
-    key, _, value = override.partition("=")
-    key = key.lstrip("+")
-    if any(ch in value for ch in "()[]{}$*"):
-        return None  # Hydra sweep functions / interpolations: let Hydra handle them
-    return key, [v.strip() for v in value.split(",") if v.strip()]
-
-
-def validate_overrides(command: str, overrides: Sequence[str]) -> None:
-    """Check agent/domain/task values up front, so a typo costs one line, not a traceback."""
-    from selfref import envs
-    from selfref.agents import check_agent
-
-    for item in overrides:
-        parsed = _values(item)
-        if parsed is None:
-            continue
-        key, values = parsed
-        for value in values:
-            if key == "agent":
-                check_agent(value, pretrain=command == "pretrain")
-            elif key == "domain" and command == "pretrain" and value not in envs.DOMAINS:
-                raise ConfigError(
-                    f"unknown domain {value!r}; valid choices: {', '.join(envs.DOMAINS)}"
-                )
-            elif key == "task" and command == "finetune":
-                envs.domain_of(value)
-            elif key == "domain" and command == "finetune":
-                raise ConfigError(
-                    "finetune takes task=<task>, not domain=; the task names its domain"
-                )
-            elif key == "task" and command == "pretrain":
-                raise ConfigError(
-                    "pretrain takes domain=<domain>, not task= "
-                    "(it is reward-free on the domain's primal task)"
-                )
-
-
-def check_composed(command: str, overrides: Sequence[str]) -> None:
-    """Compose the run's config as Hydra will, before Hydra makes its run directory: an
-    override Hydra refuses, an interpolation that does not resolve (`seed=${nope}`) or a
-    root_dir that cannot be written is one line, with nothing created."""
-    import tempfile
-
-    from hydra import compose, initialize_config_dir
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    try:
-        with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
-            cfg = compose(config_name=command, overrides=list(overrides))
-    except (HydraException, OmegaConfBaseException) as exc:
-        lines = str(exc).strip().splitlines()
-        hint = f" {lines[1]}" if len(lines) > 1 and lines[1].startswith("To append") else ""
-        raise ConfigError(f"bad override: {first_line(exc)}{hint}") from None
-    try:
-        OmegaConf.to_container(cfg, resolve=True)
-    except OmegaConfBaseException as exc:
-        key = getattr(exc, "full_key", None)
-        given = [o for o in overrides if key and o.lstrip("+").startswith(f"{key}=")]
-        where = f"{given[-1]}: " if given else f"{key}: " if key else ""
-        raise ConfigError(f"{where}{first_line(exc)}") from None
-    global _existed_before
-    run_dir = Path(str(cfg.run_dir)).absolute()
-    existing = next(p for p in (run_dir, *run_dir.parents) if p.exists())
-    _existed_before = existing
-    try:  # can a directory be made there? (root bypasses permission bits: try it)
-        Path(tempfile.mkdtemp(prefix=".selfref-", dir=existing)).rmdir()
-    except OSError as exc:
-        raise ConfigError(
-            f"root_dir={cfg.root_dir}: cannot create {run_dir} ({exc.strerror} in {existing}); "
-            "choose a writable root_dir"
-        ) from None
 
 
 DEMO_USAGE = """usage: selfref demo [key=value ...]
@@ -220,7 +130,7 @@ def bandit_main(argv: Sequence[str]) -> None:
 
 
 def sweep_main(argv: Sequence[str]) -> None:
-    from selfref.sweep import main as sweep  # lazy: selfref.sweep imports this module
+    from selfref.sweep import main as sweep
 
     sweep(argv)
 
@@ -273,9 +183,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             )
         validate_overrides(command, rest)
         if not any(arg.startswith("-") for arg in rest):  # not for Hydra's -m, --cfg, --help
-            check_composed(command, rest)
+            _check_composed(command, rest)
     except ConfigError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     sys.argv = [f"selfref {command}", *rest]
     COMMANDS[command]()
 

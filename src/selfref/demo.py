@@ -15,12 +15,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hydra import compose, initialize_config_dir
-from hydra.errors import HydraException
 from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
-from selfref.cli import CONFIG_PATH
+from selfref import config
 from selfref.errors import ConfigError, first_line
 from selfref.train.workspace import Workspace
 
@@ -38,14 +36,10 @@ DEMO_OVERRIDES = [
 OWN_KEYS = ("agent", "sr", "domain", "task", "snapshot_ts", "snapshots", "num_train_frames")
 
 
-def _compose(config: str, overrides: list[str]) -> DictConfig:
-    """The run's config; a bad override is a one-line ConfigError, as on the `selfref
-    pretrain/finetune` command line."""
-    try:
-        with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
-            return compose(config_name=config, overrides=overrides)
-    except (HydraException, OmegaConfBaseException) as exc:
-        raise _bad_override(exc) from None
+def _compose(name: str, overrides: list[str]) -> DictConfig:
+    """The run's config; a bad override is one line, as on the `selfref pretrain/finetune`
+    command line."""
+    return config.compose(name, overrides, context="bad demo override")
 
 
 def _workspace(cfg: DictConfig) -> Workspace:

@@ -1,5 +1,10 @@
 """Errors that reach the user as one line on stderr, never as a traceback."""
 
+from __future__ import annotations
+
+import sys
+from typing import NoReturn
+
 
 class ConfigError(ValueError):
     """Bad user input: a one-line message naming the bad value and the valid choices."""
@@ -48,3 +53,9 @@ class Preempted(RunStopped):
 
 class WriteFailed(RunStopped):
     """A full disk, a quota, a read-only or forbidden directory met while the run writes."""
+
+
+def fail(message: str) -> NoReturn:
+    """The one-line refusal every command ends with: `selfref: error: ...`, exit status 2."""
+    print(f"selfref: error: {message}", file=sys.stderr)
+    raise SystemExit(2)

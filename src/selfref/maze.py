@@ -23,7 +23,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -42,6 +41,7 @@ from matplotlib.colors import LogNorm, Normalize
 from matplotlib.patches import Circle, Rectangle
 from omegaconf import DictConfig, OmegaConf
 
+from selfref import config as selfref_config
 from selfref.config import changed_settings
 from selfref.errors import ConfigError, first_line
 from selfref.utils import verified_torch_load
@@ -513,25 +513,10 @@ def plot_queries(trace: QueryTrace, path: Path, panels: int = 4) -> Path:
 
 
 # ----------------------------------------------------------------------------- the runs
-#: Hydra's compose API works on one global instance: `--workers N` composes from N threads.
-_COMPOSE_LOCK = threading.Lock()
-
-
 def compose(config: str, overrides: list[str]) -> DictConfig:
-    """The run's config exactly as `selfref <config>` would build it (same resolvers); safe to
-    call from several threads at once."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    from selfref.cli import CONFIG_PATH
-
-    try:
-        with _COMPOSE_LOCK, initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
-            return hydra_compose(config_name=config, overrides=overrides)
-    except (HydraException, OmegaConfBaseException) as exc:
-        raise ConfigError(f"bad override for selfref {config}: {first_line(exc)}") from None
+    """The run's config exactly as `selfref <config>` would build it; safe to call from several
+    threads at once (`--workers`)."""
+    return selfref_config.compose(config, overrides, context=f"bad override for selfref {config}")
 
 
 def check_extra(extra: Sequence[str]) -> None:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from selfref.envs import DOMAINS, TASKS, domain_of
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, fail
 
 #: DDPG from scratch, 2M frames, states (published by a URLB author in the URLB issue tracker).
 EXPERT_SCORES: dict[str, float] = {
@@ -1184,9 +1184,7 @@ def main(argv: Sequence[str]) -> None:
         report = build_report(args.dirs, reps=args.reps, seed=args.seed, exclude=out)
         page = write_report(report, out)
     except ConfigError as exc:
-        from selfref.cli import _fail
-
-        _fail(str(exc))
+        fail(str(exc))
         return
     for note in report.notes:
         print(note)

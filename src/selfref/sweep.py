@@ -33,18 +33,28 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NoReturn
 
+from hydra import compose
+from hydra.core.override_parser.types import Override, OverrideType
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from selfref import envs
-from selfref.cli import CONFIG_PATH, _fail, validate_overrides
-from selfref.errors import ConfigError, first_line
+from selfref.config import (
+    CONFIG_PATH,
+    apply_values,
+    expand_sweep,
+    hydra_context,
+    parse_overrides,
+    validate_overrides,
+)
+from selfref.errors import ConfigError, fail, first_line
 
 EXPERIMENT_DIR = Path(CONFIG_PATH) / "experiment"
 PHASES = ("pretrain", "finetune")
@@ -259,26 +269,16 @@ def _missing_error(plan: Plan, missing: Sequence[Run]) -> ConfigError:
     )
 
 
-@contextmanager
-def _hydra() -> Iterator[None]:
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
-        yield
-
-
 class _Composer:
     """Run configs by Hydra's compose, once per combination of config-group choices: a compose
     takes ~60 ms and the 1920-run finetune grid has 22 such combinations. The value overrides
-    are then applied with Hydra's own override code (so `a.b=1` means what it means to Hydra),
-    in place: every run of a stage sets the same keys, so each run overwrites the previous
-    run's values. A returned config is valid until the next call."""
+    are then applied by Hydra's rules (`selfref.config.apply_values`: `a.b=1` means what it
+    means to Hydra), in place: every run of a stage sets the same keys, so each run overwrites
+    the previous run's values. A returned config is valid until the next call. Call it inside
+    `hydra_context()`."""
 
     def __init__(self) -> None:
-        from hydra.core.override_parser.overrides_parser import OverridesParser
-
-        self._parser = OverridesParser.create()
-        self._parsed: dict[str, Any] = {}
+        self._parsed: dict[str, Override] = {}
         self._cache: dict[tuple[str, tuple[str, ...]], DictConfig] = {}  # as composed
         self._work: dict[tuple[str, tuple[str, ...]], DictConfig] = {}  # overridden in place
 
@@ -286,16 +286,12 @@ class _Composer:
     def _is_group(key: str) -> bool:
         return "/" in key or (Path(CONFIG_PATH) / key).is_dir()
 
-    def _parse(self, item: str) -> Any:
+    def _parse(self, item: str) -> Override:
         if item not in self._parsed:  # the grammar is slow; a grid repeats few distinct items
-            self._parsed[item] = self._parser.parse_override(item)
+            (self._parsed[item],) = parse_overrides([item])
         return self._parsed[item]
 
     def __call__(self, phase: str, overrides: Sequence[str]) -> DictConfig:
-        from hydra import compose
-        from hydra._internal.config_loader_impl import ConfigLoaderImpl
-        from hydra.core.override_parser.types import OverrideType
-
         parsed = [self._parse(item) for item in overrides]
         groups = tuple(o.input_line or "" for o in parsed if self._is_group(o.key_or_group))
         values = [
@@ -316,7 +312,7 @@ class _Composer:
                 for o in values
                 if not (o.is_delete() and OmegaConf.select(cfg, o.key_or_group) is None)
             ]
-        ConfigLoaderImpl._apply_overrides_to_config(values, cfg)
+        apply_values(cfg, values)
         return cfg
 
 
@@ -324,17 +320,10 @@ def expand(stage: Stage, overrides: Sequence[str]) -> list[list[str]]:
     """A stage's runs as Hydra's basic sweeper forms them: the experiment's
     `hydra.sweeper.params`, then the command line (a key given there replaces the experiment's
     values, in place), as a cartesian product in that order."""
-    from hydra import compose
-    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     experiment = f"+experiment={stage.name}"
     cfg = compose(config_name=stage.phase, overrides=[experiment], return_hydra_config=True)
     params = cfg.hydra.sweeper.params or {}
-    items = [experiment, *(f"{k}={v}" for k, v in params.items()), *overrides]
-    parsed = OverridesParser.create().parse_overrides(items)
-    (batch,) = BasicSweeper.split_arguments(parsed, max_batch_size=None)
-    return batch
+    return expand_sweep([experiment, *(f"{k}={v}" for k, v in params.items()), *overrides])
 
 
 def _describe(stage: Stage, overrides: list[str], cfg: DictConfig) -> Run:
@@ -370,15 +359,12 @@ def plan(experiment: str, overrides: Sequence[str] = ()) -> Plan:
 
     Two runs that land in one directory are one run when their configs are equal (grids share
     runs: the ablations reuse the main grid's), and an error when they are not."""
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
     grid, stages = resolve_experiment(experiment)
     routed = Overrides.route(overrides)
     composer = _Composer()
     runs: list[Run] = []
     seen: dict[str, Run] = {}
-    with _hydra():
+    with hydra_context():
         for stage in stages:
             items = routed.for_phase(stage.phase)
             validate_overrides(stage.phase, items)
@@ -392,13 +378,13 @@ def plan(experiment: str, overrides: Sequence[str] = ()) -> Plan:
                     runs.append(run)
             except (HydraException, OmegaConfBaseException) as exc:
                 raise ConfigError(f"{stage.name}: {first_line(exc)}") from None
+            except ConfigError as exc:
+                raise ConfigError(f"{stage.name}: {exc}") from None
     return Plan(grid, stages, runs, [r for r in runs if not r.done])
 
 
 def _check_same(a: Run, b: Run) -> None:
     """Runs that share a directory must be the same run (rare: composed afresh, both)."""
-    from hydra import compose
-
     ca: dict[str, Any] = OmegaConf.to_container(  # type: ignore[assignment]
         compose(config_name=a.phase, overrides=list(a.overrides)), resolve=True
     )
@@ -856,7 +842,7 @@ def main(argv: Sequence[str]) -> None:
             outcome = run_pool(the_plan, 1, run_process, logs=False)
         code = _report(the_plan, outcome)
     except ConfigError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if code:
         raise SystemExit(code)
 
