@@ -27,6 +27,7 @@ from omegaconf import OmegaConf
 from selfref import sweep
 from selfref.config import CONFIG_PATH, hydra_context
 from selfref.errors import ConfigError
+from selfref.utils import StopRequest
 
 #: The paper's ten URL methods, its three URLB domains and their twelve tasks, listed by hand.
 METHODS = ["aps", "apt", "cic", "diayn", "disagreement", "icm", "moss", "proto", "rnd", "smm"]
@@ -670,3 +671,35 @@ def test_tiny_real_sweep_runs_pretrain_then_finetune_then_skips(tmp_path, capsys
     sweep.main(args)
     counts = stage_counts(capsys.readouterr().out)
     assert counts == {"main_pretrain": (1, 1, 0), "main_finetune": (1, 1, 0, 0)}
+
+
+def test_a_stop_signal_to_the_sweep_stops_its_runs_after_their_checkpoint(tmp_path, monkeypatch):
+    """SIGTERM to the sweep (a batch system stopping the pool): no further run starts, the
+    running ones get SIGTERM (they checkpoint and exit 128 + 15), and the pool waits for them."""
+    child = (
+        "import signal, sys, time\n"
+        "signal.signal(signal.SIGTERM, lambda *a: sys.exit(128 + signal.SIGTERM))\n"
+        "time.sleep(60)\n"
+    )
+    monkeypatch.setattr(sweep.Run, "argv", lambda self: [sys.executable, "-c", child])
+    plan = sweep.plan("ablation_budget", ["seed=0", f"root_dir={tmp_path}"])
+
+    def signal_once_both_run() -> None:
+        deadline = time.monotonic() + 30
+        while len(sweep._LIVE) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(1.0)  # the children install their handler
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    lines: list[str] = []
+    timer = threading.Thread(target=signal_once_both_run)
+    with StopRequest() as stop:
+        timer.start()
+        outcome = sweep.run_pool(plan, 2, sweep.run_process, logs=False, poll_s=0.01,
+                                 echo=lines.append, stop=stop)  # fmt: skip
+    timer.join()
+    assert outcome.signal_name == "SIGTERM" and len(outcome.stopped) == 2, outcome.failed
+    assert not outcome.ok and not outcome.failed and not sweep._LIVE
+    assert "[sweep] SIGTERM: no more runs start; the running ones checkpoint" in lines
+    assert sum("stopped (exit 143)" in line for line in lines) == 2
+    assert sum(line.startswith("[sweep 1/") or line.startswith("[sweep 2/") for line in lines) == 2

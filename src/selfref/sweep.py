@@ -32,6 +32,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
@@ -55,6 +56,7 @@ from selfref.config import (
     validate_overrides,
 )
 from selfref.errors import ConfigError, fail, first_line
+from selfref.utils import StopRequest
 
 EXPERIMENT_DIR = Path(CONFIG_PATH) / "experiment"
 PHASES = ("pretrain", "finetune")
@@ -404,15 +406,38 @@ def _check_same(a: Run, b: Run) -> None:
 Runner = Callable[[Run, Path | None], int]
 
 
+#: The runs' processes alive now, so that a stop signal to the sweep reaches them.
+_LIVE: set[subprocess.Popen[bytes]] = set()
+_LIVE_LOCK = threading.Lock()
+
+
 def run_process(run: Run, log: Path | None) -> int:
     """A run as its own `selfref <phase>` process: isolated Hydra state, torch threads and
     memory, and the same behaviour as a run started by hand."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    if log is None:
-        return subprocess.run(run.argv(), env=env).returncode
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("a") as out:
-        return subprocess.run(run.argv(), stdout=out, stderr=subprocess.STDOUT, env=env).returncode
+    with contextlib.ExitStack() as stack:
+        out = None
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            out = stack.enter_context(log.open("a"))
+        err = subprocess.STDOUT if out is not None else None
+        process = subprocess.Popen(run.argv(), stdout=out, stderr=err, env=env)
+        with _LIVE_LOCK:
+            _LIVE.add(process)
+        try:
+            return process.wait()
+        finally:
+            with _LIVE_LOCK:
+                _LIVE.discard(process)
+
+
+def _stop_runs() -> None:
+    """Ask every live run to checkpoint and stop (SIGTERM: a run that got the terminal's SIGINT
+    already ignores it, where a second SIGINT would stop it at once)."""
+    with _LIVE_LOCK:
+        for process in _LIVE:
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
 
 
 def log_path(run: Run) -> Path:
@@ -430,6 +455,9 @@ class Outcome:
     failed: list[tuple[Run, int]] = field(default_factory=list)
     #: Finetune runs never started: their snapshot was not written (its pretraining failed).
     blocked: list[Run] = field(default_factory=list)
+    #: Runs a stop signal ended after their checkpoint (exit 128 + signal), and the signal.
+    stopped: list[Run] = field(default_factory=list)
+    signal_name: str = ""
 
 
 def run_pool(
@@ -440,10 +468,14 @@ def run_pool(
     logs: bool = True,
     poll_s: float = 5.0,
     echo: Callable[[str], None] = print,
+    stop: StopRequest | None = None,
 ) -> Outcome:
     """Run the plan's unfinished runs, `workers` at a time: pretraining runs first (they unblock
     the rest), each finetune run once its snapshot file exists. A finetune run whose pretraining
-    ended without writing its snapshot is not started (reported as blocked)."""
+    ended without writing its snapshot is not started (reported as blocked). After a stop
+    signal (`stop`) no run starts, the running ones are asked to checkpoint and stop, and the
+    pool waits for them."""
+    stop = stop or StopRequest()
     producers = plan.producers()
     pretrain = [r for r in plan.todo if r.phase == "pretrain"]
     waiting = [r for r in plan.todo if r.phase == "finetune"]
@@ -463,6 +495,11 @@ def run_pool(
     with ThreadPoolExecutor(max_workers=workers) as pool:
         running: dict[Future[int], tuple[Run, float]] = {}
         while pretrain or waiting or running:
+            if stop.signum is not None and not out.signal_name:
+                out.signal_name = stop.name
+                echo(f"[sweep] {stop.name}: no more runs start; the running ones checkpoint")
+                _stop_runs()
+                pretrain, waiting = [], []
             for run in [r for r in waiting if hopeless(r)]:
                 waiting.remove(run)
                 out.blocked.append(run)
@@ -497,6 +534,9 @@ def run_pool(
                 if code == 0:
                     out.ok.append(run)
                     echo(f"[sweep] done ({minutes:.1f} min) {run.run_dir}")
+                elif out.signal_name and (code > 128 or code < 0):  # < 0: before its handler
+                    out.stopped.append(run)
+                    echo(f"[sweep] stopped (exit {code}): {run.run_dir}")
                 else:
                     out.failed.append((run, code))
                     echo(f"[sweep] FAILED (exit {code}) {run.command()}")
@@ -835,12 +875,15 @@ def main(argv: Sequence[str]) -> None:
             raise _missing_error(the_plan, missing)
         if args.dry_run or not the_plan.todo:
             return
-        if args.launcher == "pool":
-            workers = args.workers or _cpu_count()
-            outcome = run_pool(_pool_runs(the_plan, workers), workers, run_process)
-        else:
-            outcome = run_pool(the_plan, 1, run_process, logs=False)
+        with StopRequest() as stop:
+            if args.launcher == "pool":
+                workers = args.workers or _cpu_count()
+                outcome = run_pool(_pool_runs(the_plan, workers), workers, run_process, stop=stop)
+            else:
+                outcome = run_pool(the_plan, 1, run_process, logs=False, stop=stop)
         code = _report(the_plan, outcome)
+        if outcome.signal_name:
+            code = 128 + int(stop.signum)  # type: ignore[arg-type]
     except ConfigError as exc:
         fail(str(exc))
     if code:
@@ -848,10 +891,17 @@ def main(argv: Sequence[str]) -> None:
 
 
 def _report(plan: Plan, outcome: Outcome) -> int:
+    stopped = ""
+    if outcome.signal_name:
+        left = len(plan.todo) - len(outcome.ok) - len(outcome.failed) - len(outcome.blocked)
+        stopped = (
+            f", stopped by {outcome.signal_name}: {len(outcome.stopped)} checkpointed, "
+            f"{left - len(outcome.stopped)} not started (run the same command to go on)"
+        )
     print(
         f"[sweep] {plan.grid}: {len(outcome.ok)} done, {len(outcome.failed)} failed, "
         f"{len(outcome.blocked)} not started (no snapshot), "
-        f"{len(plan.runs) - len(plan.todo)} finished before",
+        f"{len(plan.runs) - len(plan.todo)} finished before{stopped}",
         flush=True,
     )
     for run, code in outcome.failed:
