@@ -32,19 +32,31 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NoReturn
 
+from hydra import compose
+from hydra.core.override_parser.types import Override, OverrideType
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from selfref import envs
-from selfref.cli import CONFIG_PATH, _fail, validate_overrides
-from selfref.errors import ConfigError, first_line
+from selfref.config import (
+    CONFIG_PATH,
+    apply_values,
+    expand_sweep,
+    hydra_context,
+    parse_overrides,
+    validate_overrides,
+)
+from selfref.errors import ConfigError, fail, first_line
+from selfref.utils import StopRequest
 
 EXPERIMENT_DIR = Path(CONFIG_PATH) / "experiment"
 PHASES = ("pretrain", "finetune")
@@ -259,26 +271,16 @@ def _missing_error(plan: Plan, missing: Sequence[Run]) -> ConfigError:
     )
 
 
-@contextmanager
-def _hydra() -> Iterator[None]:
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
-        yield
-
-
 class _Composer:
     """Run configs by Hydra's compose, once per combination of config-group choices: a compose
     takes ~60 ms and the 1920-run finetune grid has 22 such combinations. The value overrides
-    are then applied with Hydra's own override code (so `a.b=1` means what it means to Hydra),
-    in place: every run of a stage sets the same keys, so each run overwrites the previous
-    run's values. A returned config is valid until the next call."""
+    are then applied by Hydra's rules (`selfref.config.apply_values`: `a.b=1` means what it
+    means to Hydra), in place: every run of a stage sets the same keys, so each run overwrites
+    the previous run's values. A returned config is valid until the next call. Call it inside
+    `hydra_context()`."""
 
     def __init__(self) -> None:
-        from hydra.core.override_parser.overrides_parser import OverridesParser
-
-        self._parser = OverridesParser.create()
-        self._parsed: dict[str, Any] = {}
+        self._parsed: dict[str, Override] = {}
         self._cache: dict[tuple[str, tuple[str, ...]], DictConfig] = {}  # as composed
         self._work: dict[tuple[str, tuple[str, ...]], DictConfig] = {}  # overridden in place
 
@@ -286,16 +288,12 @@ class _Composer:
     def _is_group(key: str) -> bool:
         return "/" in key or (Path(CONFIG_PATH) / key).is_dir()
 
-    def _parse(self, item: str) -> Any:
+    def _parse(self, item: str) -> Override:
         if item not in self._parsed:  # the grammar is slow; a grid repeats few distinct items
-            self._parsed[item] = self._parser.parse_override(item)
+            (self._parsed[item],) = parse_overrides([item])
         return self._parsed[item]
 
     def __call__(self, phase: str, overrides: Sequence[str]) -> DictConfig:
-        from hydra import compose
-        from hydra._internal.config_loader_impl import ConfigLoaderImpl
-        from hydra.core.override_parser.types import OverrideType
-
         parsed = [self._parse(item) for item in overrides]
         groups = tuple(o.input_line or "" for o in parsed if self._is_group(o.key_or_group))
         values = [
@@ -316,7 +314,7 @@ class _Composer:
                 for o in values
                 if not (o.is_delete() and OmegaConf.select(cfg, o.key_or_group) is None)
             ]
-        ConfigLoaderImpl._apply_overrides_to_config(values, cfg)
+        apply_values(cfg, values)
         return cfg
 
 
@@ -324,17 +322,10 @@ def expand(stage: Stage, overrides: Sequence[str]) -> list[list[str]]:
     """A stage's runs as Hydra's basic sweeper forms them: the experiment's
     `hydra.sweeper.params`, then the command line (a key given there replaces the experiment's
     values, in place), as a cartesian product in that order."""
-    from hydra import compose
-    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     experiment = f"+experiment={stage.name}"
     cfg = compose(config_name=stage.phase, overrides=[experiment], return_hydra_config=True)
     params = cfg.hydra.sweeper.params or {}
-    items = [experiment, *(f"{k}={v}" for k, v in params.items()), *overrides]
-    parsed = OverridesParser.create().parse_overrides(items)
-    (batch,) = BasicSweeper.split_arguments(parsed, max_batch_size=None)
-    return batch
+    return expand_sweep([experiment, *(f"{k}={v}" for k, v in params.items()), *overrides])
 
 
 def _describe(stage: Stage, overrides: list[str], cfg: DictConfig) -> Run:
@@ -370,15 +361,12 @@ def plan(experiment: str, overrides: Sequence[str] = ()) -> Plan:
 
     Two runs that land in one directory are one run when their configs are equal (grids share
     runs: the ablations reuse the main grid's), and an error when they are not."""
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
     grid, stages = resolve_experiment(experiment)
     routed = Overrides.route(overrides)
     composer = _Composer()
     runs: list[Run] = []
     seen: dict[str, Run] = {}
-    with _hydra():
+    with hydra_context():
         for stage in stages:
             items = routed.for_phase(stage.phase)
             validate_overrides(stage.phase, items)
@@ -392,13 +380,13 @@ def plan(experiment: str, overrides: Sequence[str] = ()) -> Plan:
                     runs.append(run)
             except (HydraException, OmegaConfBaseException) as exc:
                 raise ConfigError(f"{stage.name}: {first_line(exc)}") from None
+            except ConfigError as exc:
+                raise ConfigError(f"{stage.name}: {exc}") from None
     return Plan(grid, stages, runs, [r for r in runs if not r.done])
 
 
 def _check_same(a: Run, b: Run) -> None:
     """Runs that share a directory must be the same run (rare: composed afresh, both)."""
-    from hydra import compose
-
     ca: dict[str, Any] = OmegaConf.to_container(  # type: ignore[assignment]
         compose(config_name=a.phase, overrides=list(a.overrides)), resolve=True
     )
@@ -418,15 +406,38 @@ def _check_same(a: Run, b: Run) -> None:
 Runner = Callable[[Run, Path | None], int]
 
 
+#: The runs' processes alive now, so that a stop signal to the sweep reaches them.
+_LIVE: set[subprocess.Popen[bytes]] = set()
+_LIVE_LOCK = threading.Lock()
+
+
 def run_process(run: Run, log: Path | None) -> int:
     """A run as its own `selfref <phase>` process: isolated Hydra state, torch threads and
     memory, and the same behaviour as a run started by hand."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    if log is None:
-        return subprocess.run(run.argv(), env=env).returncode
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("a") as out:
-        return subprocess.run(run.argv(), stdout=out, stderr=subprocess.STDOUT, env=env).returncode
+    with contextlib.ExitStack() as stack:
+        out = None
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            out = stack.enter_context(log.open("a"))
+        err = subprocess.STDOUT if out is not None else None
+        process = subprocess.Popen(run.argv(), stdout=out, stderr=err, env=env)
+        with _LIVE_LOCK:
+            _LIVE.add(process)
+        try:
+            return process.wait()
+        finally:
+            with _LIVE_LOCK:
+                _LIVE.discard(process)
+
+
+def _stop_runs() -> None:
+    """Ask every live run to checkpoint and stop (SIGTERM: a run that got the terminal's SIGINT
+    already ignores it, where a second SIGINT would stop it at once)."""
+    with _LIVE_LOCK:
+        for process in _LIVE:
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
 
 
 def log_path(run: Run) -> Path:
@@ -444,6 +455,9 @@ class Outcome:
     failed: list[tuple[Run, int]] = field(default_factory=list)
     #: Finetune runs never started: their snapshot was not written (its pretraining failed).
     blocked: list[Run] = field(default_factory=list)
+    #: Runs a stop signal ended after their checkpoint (exit 128 + signal), and the signal.
+    stopped: list[Run] = field(default_factory=list)
+    signal_name: str = ""
 
 
 def run_pool(
@@ -454,10 +468,14 @@ def run_pool(
     logs: bool = True,
     poll_s: float = 5.0,
     echo: Callable[[str], None] = print,
+    stop: StopRequest | None = None,
 ) -> Outcome:
     """Run the plan's unfinished runs, `workers` at a time: pretraining runs first (they unblock
     the rest), each finetune run once its snapshot file exists. A finetune run whose pretraining
-    ended without writing its snapshot is not started (reported as blocked)."""
+    ended without writing its snapshot is not started (reported as blocked). After a stop
+    signal (`stop`) no run starts, the running ones are asked to checkpoint and stop, and the
+    pool waits for them."""
+    stop = stop or StopRequest()
     producers = plan.producers()
     pretrain = [r for r in plan.todo if r.phase == "pretrain"]
     waiting = [r for r in plan.todo if r.phase == "finetune"]
@@ -477,6 +495,11 @@ def run_pool(
     with ThreadPoolExecutor(max_workers=workers) as pool:
         running: dict[Future[int], tuple[Run, float]] = {}
         while pretrain or waiting or running:
+            if stop.signum is not None and not out.signal_name:
+                out.signal_name = stop.name
+                echo(f"[sweep] {stop.name}: no more runs start; the running ones checkpoint")
+                _stop_runs()
+                pretrain, waiting = [], []
             for run in [r for r in waiting if hopeless(r)]:
                 waiting.remove(run)
                 out.blocked.append(run)
@@ -511,6 +534,9 @@ def run_pool(
                 if code == 0:
                     out.ok.append(run)
                     echo(f"[sweep] done ({minutes:.1f} min) {run.run_dir}")
+                elif out.signal_name and (code > 128 or code < 0):  # < 0: before its handler
+                    out.stopped.append(run)
+                    echo(f"[sweep] stopped (exit {code}): {run.run_dir}")
                 else:
                     out.failed.append((run, code))
                     echo(f"[sweep] FAILED (exit {code}) {run.command()}")
@@ -849,23 +875,33 @@ def main(argv: Sequence[str]) -> None:
             raise _missing_error(the_plan, missing)
         if args.dry_run or not the_plan.todo:
             return
-        if args.launcher == "pool":
-            workers = args.workers or _cpu_count()
-            outcome = run_pool(_pool_runs(the_plan, workers), workers, run_process)
-        else:
-            outcome = run_pool(the_plan, 1, run_process, logs=False)
+        with StopRequest() as stop:
+            if args.launcher == "pool":
+                workers = args.workers or _cpu_count()
+                outcome = run_pool(_pool_runs(the_plan, workers), workers, run_process, stop=stop)
+            else:
+                outcome = run_pool(the_plan, 1, run_process, logs=False, stop=stop)
         code = _report(the_plan, outcome)
+        if outcome.signal_name:
+            code = 128 + int(stop.signum)  # type: ignore[arg-type]
     except ConfigError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if code:
         raise SystemExit(code)
 
 
 def _report(plan: Plan, outcome: Outcome) -> int:
+    stopped = ""
+    if outcome.signal_name:
+        left = len(plan.todo) - len(outcome.ok) - len(outcome.failed) - len(outcome.blocked)
+        stopped = (
+            f", stopped by {outcome.signal_name}: {len(outcome.stopped)} checkpointed, "
+            f"{left - len(outcome.stopped)} not started (run the same command to go on)"
+        )
     print(
         f"[sweep] {plan.grid}: {len(outcome.ok)} done, {len(outcome.failed)} failed, "
         f"{len(outcome.blocked)} not started (no snapshot), "
-        f"{len(plan.runs) - len(plan.todo)} finished before",
+        f"{len(plan.runs) - len(plan.todo)} finished before{stopped}",
         flush=True,
     )
     for run, code in outcome.failed:
