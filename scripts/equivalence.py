@@ -6,8 +6,8 @@ runs compute must too.
     python scripts/equivalence.py record results/equivalence/before.json [--root DIR]
     python scripts/equivalence.py compare results/equivalence/before.json after.json
 
-The runs: pretraining of a knowledge- (RND), a data- (APT) and a competence-based (DIAYN)
-method, each plain and with Self-Reference, on point_mass_maze, then a finetune from each
+The runs: pretraining of knowledge- (RND), data- (APT, ProtoRL) and competence-based (DIAYN,
+APS) methods, each plain and with Self-Reference, on point_mass_maze, then a finetune from each
 snapshot, and DDPG / DDPG + SR from scratch. Every train.csv and eval.csv cell is recorded as
 written (floats as repr writes them) except the wall-clock ones (fps, time, ms).
 """
@@ -45,7 +45,20 @@ SR = [
     "sr.ref_dim=16",
     "sr.heads=2",
 ]
-METHODS = {"rnd": ["agent.rep_dim=16"], "apt": ["agent.rep_dim=16"], "diayn": []}
+#: Knowledge- (RND), data- (APT, ProtoRL: its queue) and competence-based (DIAYN; APS: its task
+#: regression, which fits after `num_init_steps` finetuning transitions) methods.
+METHODS = {
+    "rnd": ["agent.rep_dim=16"],
+    "apt": ["agent.rep_dim=16"],
+    "proto": [
+        "agent.pred_dim=16",
+        "agent.proj_dim=16",
+        "agent.num_protos=16",
+        "agent.queue_size=64",
+    ],
+    "diayn": [],
+    "aps": ["agent.num_init_steps=200"],
+}
 #: Wall-clock columns: they differ between any two runs.
 CLOCK = re.compile(r"^(fps|total_time|time/.*|.*_ms)$")
 

@@ -160,3 +160,27 @@ def test_seeded_sampling_is_deterministic():
 
     np.testing.assert_array_equal(draw(3), draw(3))
     assert not np.array_equal(draw(3), draw(4))
+
+
+def test_complete_since_lists_the_transitions_written_since_a_mark_across_the_wrap():
+    """Episodes of 3 transitions (4 rows with the final observation) in a 14-row ring: from a
+    marked row, every later transition whose next observation is stored, in order, each with
+    its own next observation and reward."""
+    buf = ReplayBuffer(obs_dim=1, action_dim=1, capacity=14, nstep=1)
+    written: list[tuple[float, float, float]] = []  # (obs, next obs, reward) per transition
+    mark = None
+    for episode in range(4):
+        for t in range(3):
+            obs = 10.0 * episode + t
+            buf.add(np.array([obs], np.float32), np.zeros(1, np.float32), obs / 100, 1.0)
+            if episode == 1 and t == 1:
+                mark, first = buf.newest_row(), len(written)
+            written.append((obs, obs + 1, obs / 100))
+        buf.end_episode(np.array([10.0 * episode + 3], np.float32))
+    assert mark is not None and buf.cursor < mark  # 16 rows written: the ring has wrapped
+    rows = buf.complete_since(mark)
+    next_obs, reward = buf.one_step(rows)
+    want = written[first:]
+    assert next_obs[:, 0].tolist() == [w[1] for w in want]
+    np.testing.assert_allclose(reward, [w[2] for w in want], rtol=1e-6)
+    assert buf.obs[rows, 0].tolist() == [w[0] for w in want]

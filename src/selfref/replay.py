@@ -108,6 +108,23 @@ class ReplayBuffer:
         self.num_episodes += 1
         return i
 
+    # ------------------------------------------------------------------- the recent rows
+    def newest_row(self) -> int:
+        """The row of the newest transition (or final observation) written."""
+        return (self.cursor - 1) % self.capacity
+
+    def complete_since(self, row: int) -> np.ndarray:
+        """Rows from `row` to the newest, in the order written, that start a complete
+        transition (their next observation is stored): what a method fits on the transitions
+        since a moment it marked with `newest_row` (APS's task regression)."""
+        count = (self.cursor - row) % self.capacity
+        rows = (row + np.arange(count)) % self.capacity
+        return rows[self.episode[rows] == self.episode[(rows + 1) % self.capacity]]
+
+    def one_step(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(next observations, rewards) of the one-step transitions starting at `rows`."""
+        return self.obs[(rows + 1) % self.capacity], self.reward[rows]
+
     # ------------------------------------------------------------------------------ sampling
     def num_valid(self) -> int:
         rows = np.arange(self.size)

@@ -117,9 +117,6 @@ class APS(URLMethod):
             "intr/aps_sf_reward": sf.mean().item(),
         }
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     @torch.no_grad()
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         """Pure: the running mean is read, not updated. With `reference`, the entropy's
@@ -151,18 +148,18 @@ class APS(URLMethod):
         if bool(self.fitted) or global_step <= self.num_seed_steps:
             return
         if int(self.start_row) < 0:
-            self.start_row.fill_((replay.cursor - 1) % replay.capacity)
+            self.start_row.fill_(replay.newest_row())
         if global_step - self.num_seed_steps <= self.num_init_steps:
             return  # fewer than num_init_steps complete transitions since the seed frames
-        count = (replay.cursor - int(self.start_row)) % replay.capacity
-        rows = (int(self.start_row) + np.arange(count)) % replay.capacity
-        valid = rows[replay.episode[rows] == replay.episode[(rows + 1) % replay.capacity]]
-        if len(valid) < self.num_init_steps:
+        rows = replay.complete_since(int(self.start_row))
+        if len(rows) < self.num_init_steps:
             return
-        valid = valid[: self.num_init_steps]
-        next_obs = torch.as_tensor(replay.obs[(valid + 1) % replay.capacity])
-        reward = torch.as_tensor(replay.reward[valid]).unsqueeze(1)
-        self.fit_task(next_obs.to(self.task.device), reward.to(self.task.device))
+        next_obs, reward = replay.one_step(rows[: self.num_init_steps])
+        device = self.task.device
+        self.fit_task(
+            torch.as_tensor(next_obs, device=device),
+            torch.as_tensor(reward, device=device).unsqueeze(1),
+        )
 
     @torch.no_grad()
     def fit_task(self, next_obs: Tensor, reward: Tensor) -> None:

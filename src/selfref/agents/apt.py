@@ -111,9 +111,6 @@ class APT(URLMethod):
             metrics["intr/apt_knn_mean"] = self.knn_rms.mean.item()
         return reward, metrics
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     @torch.no_grad()
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         target = None if reference is None else self.rep(reference.obs)

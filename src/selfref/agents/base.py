@@ -22,8 +22,10 @@ Meta = dict[str, np.ndarray]
 
 
 class URLMethod(nn.Module):
-    """Base class of the ten URL methods. Subclasses set `name` and implement `compute_reward`
-    and `update`; they may override `update_and_reward` to share one forward pass between them."""
+    """Base class of the ten URL methods. Subclasses set `name` and implement two hooks:
+    `update_and_reward` (the backbone's one call per update: the method's own step and the
+    batch's intrinsic reward, sharing a forward pass where the reference code does) and the
+    pure `compute_reward` (for transitions that are not a replay batch)."""
 
     name: ClassVar[str] = ""
     #: Dimension of the skill vector fed to actor and critic (0: no skills).
@@ -43,15 +45,17 @@ class URLMethod(nn.Module):
         row against `reference`'s states (a replay batch) when given, else among `batch`."""
         raise NotImplementedError
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        """One step of the method's own networks; returns metrics namespaced `intr/...`."""
+    def update_and_reward(self, batch: Batch, step: int) -> tuple[Tensor, dict[str, float]]:
+        """One step of the method's own networks on a replay batch, and that batch's intrinsic
+        reward (B, 1) without gradient, computed as the reference code does (before or after
+        the step, from the loss's forward pass or a second one). Running statistics and queues
+        are updated here, never in `compute_reward`. Returns (reward, metrics namespaced
+        `intr/...`)."""
         raise NotImplementedError
 
-    def update_and_reward(self, batch: Batch, step: int) -> tuple[Tensor, dict[str, float]]:
-        metrics = self.update(batch, step)
-        with torch.no_grad():
-            reward = self.compute_reward(batch)
-        return reward, metrics
+    def update(self, batch: Batch, step: int) -> dict[str, float]:
+        """The method's step alone (its metrics), for analyses and tests."""
+        return self.update_and_reward(batch, step)[1]
 
     # ------------------------------------------------------------------------------ skill hooks
     def init_meta(self) -> Meta:

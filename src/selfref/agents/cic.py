@@ -217,9 +217,6 @@ class CIC(URLMethod):
             f"intr/{self.name}_accuracy": accuracy.float().mean().item(),
         }
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     @torch.no_grad()
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         """Pure: the running statistics are read, not updated. With `reference`, each row's

@@ -91,9 +91,6 @@ class DIAYN(URLMethod):
             "intr/diayn_acc": accuracy.item(),
         }
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         with torch.no_grad():
             log_q = F.log_softmax(self.discriminator(batch.next_obs), dim=1)

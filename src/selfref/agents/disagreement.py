@@ -83,9 +83,6 @@ class Disagreement(URLMethod):
         reward = self.compute_reward(batch) if self.reward_after_update else self._reward(preds)
         return reward.detach(), {"intr/disagreement_loss": loss.item()}
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         with torch.no_grad():
             return self._reward(self.predict(batch))

@@ -80,9 +80,6 @@ class ICM(URLMethod):
             "intr/icm_inverse_error": inverse_error.mean().item(),
         }
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         with torch.no_grad():
             return self._reward(self.forward_error(batch))

@@ -101,7 +101,7 @@ class ProtoRL(URLMethod):
         """Unit-norm embedding the queue and the reward live in, (B, pred_dim)."""
         return F.normalize(self.predictor(obs), dim=1)
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
+    def _learn(self, batch: Batch, step: int) -> dict[str, float]:
         """Cross-entropy between the online prediction for s and the target's Sinkhorn
         assignment for s' (n steps later), then re-normalise the prototypes and step the EMA."""
         s = F.normalize(self.projector(self.predictor(batch.obs)), dim=1)
@@ -141,7 +141,7 @@ class ProtoRL(URLMethod):
         """The update, then the reward: distance from each embedded next state to its
         `topk`-th nearest candidate in the queue, after enqueuing this batch's candidates
         (URLB's order)."""
-        metrics = self.update(batch, step)
+        metrics = self._learn(batch, step)
         with torch.no_grad():
             z = self.embed(batch.next_obs)
             self.enqueue(z)

@@ -94,9 +94,6 @@ class RND(URLMethod):
             "intr/rnd_error_std": self.error_rms.var.sqrt().item(),
         }
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     @torch.no_grad()
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         error = self.prediction_error(batch.obs, running=True)

@@ -109,9 +109,6 @@ class SMM(URLMethod):
             "intr/smm_state_ent": h_s_z.mean().item(),
         }
 
-    def update(self, batch: Batch, step: int) -> dict[str, float]:
-        return self.update_and_reward(batch, step)[1]
-
     def compute_reward(self, batch: Batch, reference: Batch | None = None) -> Tensor:
         with torch.no_grad():
             h_s_z, h_z_s, _, _ = self._terms(batch)
