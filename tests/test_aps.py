@@ -23,6 +23,7 @@ from helpers import (
 from selfref.agents.aps import APS
 from selfref.agents.ddpg import DDPG
 from selfref.config import CONFIG_PATH
+from selfref.errors import ConfigError
 from selfref.replay import Batch, ReplayBuffer
 
 OBS, ACT, B, SF = 5, 3, 32, 10
@@ -190,6 +191,33 @@ def test_fit_task_recovers_a_known_w_from_noisy_linear_rewards():
     aps.fit_task(next_obs, reward)
     torch.testing.assert_close(aps.task, w_true / w_true.norm(), atol=2e-3, rtol=0)
     assert bool(aps.fitted)
+
+
+def test_the_normal_equations_solve_the_same_least_squares_and_round_the_same_every_time():
+    """The default solver's w equals lstsq's (float64 NumPy) to float32 precision, and is the
+    same to the bit for copies of the data at 16 memory offsets (MKL's lstsq, URLB's call,
+    gives up to 12 different roundings there, and others from one process to the next)."""
+    g = torch.Generator().manual_seed(2)
+    next_obs = torch.randn(400, OBS, generator=g)
+    reward = torch.rand(400, 1, generator=g)
+    results = set()
+    for offset in range(16):
+        aps = make()
+        buf = torch.empty(400 * OBS + offset)
+        moved = buf[offset:].view(400, OBS)
+        moved.copy_(next_obs)
+        aps.fit_task(moved, reward)
+        results.add(aps.task.numpy().tobytes())
+    assert len(results) == 1
+    with torch.no_grad():
+        phi = aps.features(next_obs).double().numpy()
+    w = np.linalg.lstsq(phi, reward.double().numpy(), rcond=None)[0][:, 0]
+    np.testing.assert_allclose(aps.task.numpy(), w / np.linalg.norm(w), rtol=0, atol=1e-5)
+    urlb = make(task_solver="lstsq")
+    urlb.fit_task(next_obs, reward)
+    np.testing.assert_allclose(urlb.task.numpy(), aps.task.numpy(), rtol=0, atol=1e-5)
+    with pytest.raises(ConfigError, match=r"agent.task_solver='qr' is invalid; valid choices"):
+        make(task_solver="qr")
 
 
 def run_finetune(aps: APS, seed_steps: int, total: int, ep_len: int = 10):

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from selfref.agents.base import Meta, RunningMeanStd, URLMethod
 from selfref.agents.knn import particle_entropy_reward
+from selfref.errors import ConfigError
 from selfref.replay import Batch, ReplayBuffer
 from selfref.utils import make_adam, mlp, weight_init
 
@@ -35,6 +36,10 @@ if TYPE_CHECKING:
 def random_unit_vector(dim: int) -> np.ndarray:
     w = np.random.randn(dim).astype(np.float32)
     return w / np.linalg.norm(w)
+
+
+#: How the finetuning task vector is solved for (`APS.fit_task`).
+TASK_SOLVERS = ("normal", "lstsq")
 
 
 class APS(URLMethod):
@@ -59,8 +64,15 @@ class APS(URLMethod):
         knn_clip: float = 1e-4,
         reward_after_update: bool = True,
         num_init_steps: int = 4096,
+        task_solver: str = "normal",
     ) -> None:
         super().__init__()
+        if task_solver not in TASK_SOLVERS:
+            raise ConfigError(
+                f"agent.task_solver={task_solver!r} is invalid; valid choices: "
+                + ", ".join(TASK_SOLVERS)
+            )
+        self.task_solver = task_solver
         self.skill_dim, self.update_task_every_step = sf_dim, update_task_every_step
         self.knn_k, self.knn_avg, self.knn_clip = knn_k, knn_avg, knn_clip
         self.reward_after_update = reward_after_update
@@ -155,17 +167,30 @@ class APS(URLMethod):
         if len(rows) < self.num_init_steps:
             return
         next_obs, reward = replay.one_step(rows[: self.num_init_steps])
+        # Copies, not views of numpy's memory: LAPACK's least squares rounds differently with
+        # the data's alignment, and torch's own buffers are always 64-byte aligned (a view
+        # made seeded runs differ in the 9th digit).
         device = self.task.device
         self.fit_task(
-            torch.as_tensor(next_obs, device=device),
-            torch.as_tensor(reward, device=device).unsqueeze(1),
+            torch.tensor(next_obs, device=device), torch.tensor(reward, device=device)[:, None]
         )
 
     @torch.no_grad()
     def fit_task(self, next_obs: Tensor, reward: Tensor) -> None:
         """w = argmin ‖Φw − r‖² (Φ: N × sf_dim features, r: N × 1), normalised to unit length
-        as URLB; a zero solution (no task reward seen yet) falls back to a random unit w."""
-        w = torch.linalg.lstsq(self.features(next_obs), reward).solution[:, 0]
+        as URLB; a zero solution (no task reward seen yet) falls back to a random unit w.
+        `normal`: the normal equations ΦᵀΦ w = Φᵀr in float64, the same minimiser, computed
+        the same way in every process (`lstsq`, URLB's call, rounds differently from one
+        process to the next on MKL, so seeded runs would not repeat)."""
+        phi = self.features(next_obs)
+        w = None
+        if self.task_solver == "normal":
+            phi64, r64 = phi.double(), reward.double()
+            w64, info = torch.linalg.solve_ex(phi64.T @ phi64, phi64.T @ r64)
+            if int(info) == 0:  # else a singular ΦᵀΦ: lstsq's minimum-norm solution below
+                w = w64[:, 0].float()
+        if w is None:
+            w = torch.linalg.lstsq(phi, reward).solution[:, 0]
         norm = w.norm()
         if not torch.isfinite(norm) or norm < 1e-8:
             warnings.warn("APS: degenerate task regression; keeping a random w", stacklevel=3)

@@ -9,3 +9,4 @@ knn_rms: true                 # kNN distances / their running mean (URLB's PBE)
 knn_clip: 1.0e-4
 reward_after_update: true     # reward on φ re-encoded after this step's update, as URLB | false: the loss's pass
 num_init_steps: 4096          # finetuning: transitions after the seed frames that w is fitted on
+task_solver: normal           # finetuning w: normal equations in float64 (repeatable) | lstsq (URLB: float32 lstsq, which MKL rounds differently per process)
