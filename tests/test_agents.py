@@ -174,11 +174,11 @@ class Skilled(URLMethod):
         super().__init__()
         self.w = torch.nn.Parameter(torch.zeros(1))
 
-    def compute_reward(self, b: Batch) -> torch.Tensor:
+    def compute_reward(self, b: Batch, reference: Batch | None = None) -> torch.Tensor:
         return b.extras["skill"][:, :1] * 0 + 1.0
 
-    def update(self, b: Batch, step: int) -> dict[str, float]:
-        return {}
+    def update_and_reward(self, b: Batch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        return self.compute_reward(b), {}
 
 
 def test_skill_is_an_extra_input_to_actor_and_critic():
