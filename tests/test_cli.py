@@ -180,7 +180,7 @@ def test_demo_pretrains_and_finetunes_apt_with_and_without_sr_then_reports(tmp_p
     from selfref.demo import run_demo
 
     summary = run_demo(
-        [f"root_dir={tmp_path}", *TINY, *TINY_SR],
+        [f"root_dir={tmp_path}", *TINY, *TINY_SR, "save_video=false"],
         pretrain_frames=2000,
         finetune_frames=1000,
         reps=50,
@@ -199,6 +199,31 @@ def test_demo_pretrains_and_finetunes_apt_with_and_without_sr_then_reports(tmp_p
     out = capsys.readouterr().out
     assert "selfref demo finished" in out and str(report) in out
     assert (tmp_path / "demo_summary.json").is_file()
+
+
+def test_demo_videos_the_last_evaluation_only_where_it_can(monkeypatch):
+    import ctypes.util
+    import importlib.util
+
+    from selfref import demo
+
+    found = {"EGL": "libEGL.so.1"}
+    monkeypatch.setattr(ctypes.util, "find_library", found.get)
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: object())
+    monkeypatch.setattr("selfref.envs.enable_rendering", lambda: "egl")
+    assert demo.video_setting() == ("save_video=last", None)
+    found.clear()  # no EGL, no OSMesa
+    assert demo.video_setting() == (
+        "save_video=false",
+        "no video: no off-screen OpenGL library (install libegl1 or libosmesa6)",
+    )
+    found["OSMesa"] = "libOSMesa.so.8"
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name: None if name == "imageio_ffmpeg" else object()
+    )
+    assert demo.video_setting() == ("save_video=false", "no video: pip install -e '.[video]'")
+    monkeypatch.setattr(importlib.util, "find_spec", real_find_spec)
 
 
 def test_demo_refuses_overrides_of_what_it_sets(tmp_path):

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from conftest import TINY, TINY_SR
 from omegaconf import OmegaConf
 
@@ -381,6 +382,21 @@ def test_tiny_real_run_and_reuse(
     monkeypatch.setattr(maze.subprocess, "run", no_training)
     maze.main(args)
     assert capfd.readouterr().out.count("finished, reused") == 3
+
+    # Each finished pretraining run left its visited positions beside its summary: the
+    # replay's own rows, in order. Without the checkpoint the figures come out the same.
+    plain = next((root / "pretrain" / "point_mass_maze").glob("apt/seed0"))
+    from selfref.train.workspace import CHECKPOINT_NAME
+
+    replay = torch.load(plain / CHECKPOINT_NAME, weights_only=False)["replay"]
+    with np.load(plain / maze.VISITED_NAME) as small:
+        np.testing.assert_array_equal(small["xy"], replay["arrays"]["obs"].numpy()[:, :2])
+        np.testing.assert_array_equal(small["episode"], replay["arrays"]["episode"].numpy())
+        assert int(small["num_episodes"]) == int(replay["num_episodes"])
+    (plain / CHECKPOINT_NAME).unlink()
+    maze.main(args)
+    pd.testing.assert_frame_equal(pd.read_csv(out / "coverage.csv"), table)
+    capfd.readouterr()
     # ... but not one with other settings in the same directory.
     with pytest.raises(SystemExit):
         maze.main([*args, "ddpg.hidden_dim=64"])

@@ -28,7 +28,7 @@ USAGE = """usage: selfref <command> [key=value ...]
 commands:
   pretrain   reward-free pretraining  selfref pretrain agent=rnd domain=walker seed=0
   finetune   finetune on a task     selfref finetune agent=rnd task=walker_run snapshot_ts=100000
-  demo       tiny pretrain -> finetune on point_mass_maze (9-30 min on 2 CPU cores)
+  demo       tiny pretrain -> finetune on point_mass_maze (~5 min on 2 CPU cores)
   sweep      a grid of runs, local or on Slurm (docs/sweeps.md)   selfref sweep main --dry-run
   report     IQM, optimality gap, profiles, tables, report.html   selfref report runs/
   maze       point_mass_maze figures, APT vs APT + SR   selfref maze --frames 100000 --seeds 3
@@ -103,9 +103,10 @@ def finetune_app(cfg: DictConfig) -> None:
 
 DEMO_USAGE = """usage: selfref demo [key=value ...]
 
-APT and APT + Self-Reference pretrain 10k reward-free frames on point_mass_maze, finetune 10k
-frames on point_mass_maze_reach_top_left, then `selfref report` and `selfref maze` figures
-(9-30 min on 2 CPU cores). key=value overrides apply to every run, e.g. root_dir=/tmp/demo seed=1.
+APT and APT + Self-Reference pretrain 4k reward-free frames on point_mass_maze, finetune 2k
+frames on point_mass_maze_reach_top_left (a video of each one's last evaluation where MuJoCo can
+render), then `selfref report` and `selfref maze` figures (~5 min on 2 CPU cores). key=value
+overrides apply to every run, e.g. root_dir=/tmp/demo seed=1.
 """
 
 

@@ -22,18 +22,44 @@ from selfref import config
 from selfref.errors import ConfigError, first_line
 from selfref.train.workspace import Workspace
 
-PRETRAIN_FRAMES = 10_000
-FINETUNE_FRAMES = 10_000
+#: Budgets chosen by measurement (docs/demo timing in the README): the whole demo in ≤ 10 min on
+#: a slow 2-core machine. Long enough to show every part at work, far too short to compare APT
+#: with APT + SR: that is `selfref maze` (100k frames, 3 seeds; results/maze_100k/).
+PRETRAIN_FRAMES = 4_000
+FINETUNE_FRAMES = 2_000
 AGENT = "apt"
 DOMAIN = "point_mass_maze"
 TASK = "point_mass_maze_reach_top_left"
 DEMO_OVERRIDES = [
     "root_dir=runs/demo",
-    "num_seed_frames=2000",
+    "num_seed_frames=1000",
     "checkpoint_every_frames=0",
 ]
 #: Keys the demo sets per run: an override of them would make the runs alike.
 OWN_KEYS = ("agent", "sr", "domain", "task", "snapshot_ts", "snapshots", "num_train_frames")
+
+
+def video_setting() -> tuple[str, str | None]:
+    """`save_video=last` (each finetune's final evaluation episode as an mp4) where this machine
+    can render and encode, else `save_video=false` and the one line saying what is missing: the
+    demo must run on every machine the README's setup makes."""
+    import ctypes.util
+    import importlib.util
+
+    from selfref.envs import GL_BACKENDS
+
+    if not all(importlib.util.find_spec(m) for m in ("imageio", "imageio_ffmpeg")):
+        return "save_video=false", "no video: pip install -e '.[video]'"
+    if not any(ctypes.util.find_library(lib) for _, lib, _ in GL_BACKENDS):
+        packages = " or ".join(package for _, _, package in GL_BACKENDS)
+        return "save_video=false", f"no video: no off-screen OpenGL library (install {packages})"
+    from selfref.envs import enable_rendering
+
+    try:  # the runs share this process: dm_control must load with the backend from the start
+        enable_rendering()
+    except ConfigError as exc:
+        return "save_video=false", f"no video: {first_line(exc)}"
+    return "save_video=last", None
 
 
 def _compose(name: str, overrides: list[str]) -> DictConfig:
@@ -74,6 +100,11 @@ def run_demo(
             )
     start = time.perf_counter()
     common = [*DEMO_OVERRIDES, *extra]
+    video, missing = video_setting()
+    if any(o.lstrip("+").startswith("save_video=") for o in extra):
+        video, missing = "", None  # the user's own choice
+    if missing is not None:
+        print(f"selfref demo: {missing}", flush=True)
     steps = 5
     pretrain_overrides = {
         sr: [
@@ -96,6 +127,7 @@ def run_demo(
             f"num_train_frames={finetune_frames}",
             f"eval_every_frames={max(finetune_frames // 2, 1)}",
             "num_eval_episodes=5",
+            *([video] if video else []),
             *common,
         ]
         for sr in (False, True)

@@ -229,14 +229,51 @@ class VisitedStates:
         return self.obs[:n, :2]
 
 
+#: A finished pretraining run's visited positions, written beside its summary.json: what the
+#: coverage and visitation figures need (≈1 MB at 100k frames), kept with the run's other small
+#: outputs so that a finished run outlives its checkpoint (and the machine that held it).
+VISITED_NAME = "visited.npz"
+
+
+def save_visited(run: VisitedStates, path: Path) -> None:
+    """The positions (not the whole states) and the episode layout, compressed."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("wb") as f:
+        np.savez_compressed(
+            f,
+            xy=run.obs[:, :2].astype(np.float32),
+            episode=run.episode.astype(np.int64),
+            num_episodes=run.num_episodes,
+            action_repeat=run.action_repeat,
+            frames=run.frames,
+        )
+    tmp.replace(path)
+
+
 def load_visited(run_dir: Path) -> VisitedStates:
-    """The visited states of a finished run from its kept final checkpoint."""
+    """The visited states of a finished run: its `visited.npz` when there is one, else its kept
+    final checkpoint's replay (and then it writes the `visited.npz`)."""
     from selfref.train.workspace import CHECKPOINT_NAME
 
-    path = run_dir / CHECKPOINT_NAME
+    small = run_dir / VISITED_NAME
+    if small.is_file():
+        with np.load(small) as f:
+            return VisitedStates(
+                obs=f["xy"],
+                episode=f["episode"],
+                num_episodes=int(f["num_episodes"]),
+                action_repeat=int(f["action_repeat"]),
+                frames=int(f["frames"]),
+            )
+    run = _visited_from_checkpoint(run_dir / CHECKPOINT_NAME, run_dir)
+    save_visited(run, small)
+    return run
+
+
+def _visited_from_checkpoint(path: Path, run_dir: Path) -> VisitedStates:
     if not path.is_file():
         raise ConfigError(
-            f"{run_dir} has no {CHECKPOINT_NAME} (it ran with keep_checkpoint=false); "
+            f"{run_dir} has no {path.name} (it ran with keep_checkpoint=false); "
             "delete the run directory so that `selfref maze` reruns it"
         )
     ckpt = verified_torch_load(  # ours: holds RNG states
@@ -619,6 +656,8 @@ def ensure_run(config: str, overrides: list[str], label: str) -> Path:
     rc = subprocess.run(cmd, env=env).returncode
     if rc != 0:
         raise ConfigError(f"`selfref {' '.join([config, *overrides])}` failed (exit status {rc})")
+    if config == "pretrain":
+        load_visited(run_dir)  # writes visited.npz now, beside summary.json
     return run_dir
 
 
