@@ -202,23 +202,22 @@ def test_demo_pretrains_and_finetunes_apt_with_and_without_sr_then_reports(tmp_p
 
 
 def test_demo_videos_the_last_evaluation_only_where_it_can(monkeypatch):
-    import ctypes.util
     import importlib.util
 
     from selfref import demo
 
-    found = {"EGL": "libEGL.so.1"}
-    monkeypatch.setattr(ctypes.util, "find_library", found.get)
+    def no_library() -> str:
+        raise ConfigError("save_video needs an off-screen OpenGL library and none was found")
+
     real_find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: object())
     monkeypatch.setattr("selfref.envs.enable_rendering", lambda: "egl")
     assert demo.video_setting() == ("save_video=last", None)
-    found.clear()  # no EGL, no OSMesa
+    monkeypatch.setattr("selfref.envs.enable_rendering", no_library)
     assert demo.video_setting() == (
         "save_video=false",
-        "no video: no off-screen OpenGL library (install libegl1 or libosmesa6)",
+        "no video: save_video needs an off-screen OpenGL library and none was found",
     )
-    found["OSMesa"] = "libOSMesa.so.8"
     monkeypatch.setattr(
         importlib.util, "find_spec", lambda name: None if name == "imageio_ffmpeg" else object()
     )

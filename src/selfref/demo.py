@@ -42,20 +42,15 @@ OWN_KEYS = ("agent", "sr", "domain", "task", "snapshot_ts", "snapshots", "num_tr
 def video_setting() -> tuple[str, str | None]:
     """`save_video=last` (each finetune's final evaluation episode as an mp4) where this machine
     can render and encode, else `save_video=false` and the one line saying what is missing: the
-    demo must run on every machine the README's setup makes."""
-    import ctypes.util
+    demo must run on every machine the README's setup makes. The runs share this process, so
+    the rendering backend is chosen here, before dm_control first loads."""
     import importlib.util
 
-    from selfref.envs import GL_BACKENDS
+    from selfref.envs import enable_rendering
 
     if not all(importlib.util.find_spec(m) for m in ("imageio", "imageio_ffmpeg")):
         return "save_video=false", "no video: pip install -e '.[video]'"
-    if not any(ctypes.util.find_library(lib) for _, lib, _ in GL_BACKENDS):
-        packages = " or ".join(package for _, _, package in GL_BACKENDS)
-        return "save_video=false", f"no video: no off-screen OpenGL library (install {packages})"
-    from selfref.envs import enable_rendering
-
-    try:  # the runs share this process: dm_control must load with the backend from the start
+    try:
         enable_rendering()
     except ConfigError as exc:
         return "save_video=false", f"no video: {first_line(exc)}"
