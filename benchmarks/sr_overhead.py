@@ -28,9 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from selfref.agents import make_agent
 from selfref.replay import ReplayBuffer
-from selfref.sr import SRConfig
+from selfref.sr import SRConfig, make_agent
 from selfref.sr.memory import archive_size
 from selfref.utils import flush_denormals
 
@@ -58,7 +57,7 @@ def act_latency(domain: str, window: int, backend: str, repeats: int) -> dict[st
     agent = make_agent(
         "rnd", obs_dim, ACTION_DIM[domain], device, DDPG, {}, 0, cfg, sr_archive=window
     )
-    sr = agent.sr
+    sr = agent.extra
     assert sr is not None
     rng = np.random.default_rng(0)
     fill_memory(sr, window, obs_dim, rng)
@@ -69,7 +68,7 @@ def act_latency(domain: str, window: int, backend: str, repeats: int) -> dict[st
         t0 = time.perf_counter()
         ids, _ = sr.retrieve(o, None, store=False)  # store=False: the episode list stays empty
         t1 = time.perf_counter()
-        agent.act(o, {}, 10**9, eval_mode=False, sr_keys=ids)
+        agent.act(o, {}, 10**9, eval_mode=False, extra_keys=ids)
         t2 = time.perf_counter()
         if i >= 10:
             retrieve.append(t1 - t0)
@@ -124,7 +123,7 @@ def update_overhead(domain: str, repeats: int) -> dict[str, float]:
             batch = replay.sample(512)
             t0 = time.perf_counter()
             if name == "on":
-                agent.references(batch)
+                agent.extra.batch_inputs(batch)
             t1 = time.perf_counter()
             agent.update(batch, 10**6, reward_free=True)
             t2 = time.perf_counter()
@@ -183,9 +182,9 @@ def memory_footprint(domain: str, capacity: int) -> dict[str, float]:
         cfg,
         archive_size(cfg.window, capacity, cfg.D, EPISODE - 1),
     )
-    assert agent.sr is not None
-    mem = agent.sr.memory
-    fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
+    assert agent.extra is not None
+    mem = agent.extra.memory
+    fill_memory(agent.extra, cfg.window, obs_dim, np.random.default_rng(0))
     archive = mem.states.nbytes + mem.traj_start.nbytes + mem.episode_last.nbytes
     index = cfg.window * obs_dim * 4  # the window's normalised keys in the backend
     mb = 1 / 2**20
@@ -204,7 +203,7 @@ def requery_ms(domain: str, repeats: int = 5) -> dict[str, float]:
     obs_dim, device = OBS_DIM[domain], torch.device("cpu")
     cfg = SRConfig(enabled=True, mode="nn", requery=True)
     agent = make_agent("rnd", obs_dim, ACTION_DIM[domain], device, DDPG, {}, 0, cfg, 200_000)
-    sr = agent.sr
+    sr = agent.extra
     assert sr is not None
     rng = np.random.default_rng(0)
     fill_memory(sr, cfg.window, obs_dim, rng)
@@ -240,9 +239,9 @@ def _peak_rss_mb(domain: str, capacity: int, sr: bool, buffers: bool) -> float:
         for a in arrays + list(replay.extras.values()):
             a.fill(1)
         if sr:
-            assert agent.sr is not None
-            mem = agent.sr.memory
-            fill_memory(agent.sr, cfg.window, obs_dim, np.random.default_rng(0))
+            assert agent.extra is not None
+            mem = agent.extra.memory
+            fill_memory(agent.extra, cfg.window, obs_dim, np.random.default_rng(0))
             for a in (mem.states, mem.traj_start, mem.episode_last):
                 a.fill(1)
     # VmHWM: this process image's peak. (ru_maxrss would also count the parent's memory at

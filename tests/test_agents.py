@@ -320,3 +320,66 @@ def test_full_state_dict_round_trip_includes_optimizer():
     assert ma == mb
     torch.testing.assert_close(flat(a.actor), flat(b.actor))
     torch.testing.assert_close(flat(a.method), flat(b.method))
+
+
+def test_the_backbone_does_not_import_the_add_on():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, selfref.agents; "
+        "print(sorted(m for m in sys.modules if m.startswith('selfref.sr')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+class GivenU:
+    """The smallest add-on: u itself is the input (no per-network module), one row per state."""
+
+    state_key, display_name = "given_u", "a given u"
+    dim, reuse_critic_term, freeze_pretrained_critic = 4, False, False
+
+    def __init__(self) -> None:
+        self.u = torch.tensor([[1.0, -2.0, 0.5, 3.0]])
+
+    def module(self, in_dim: int) -> None:
+        return None
+
+    def act_inputs(self, keys, evaluating):
+        return self.u
+
+    def batch_inputs(self, b: Batch):
+        n = b.obs.shape[0]
+        return self.u.expand(n, -1), self.u.expand(n, -1)
+
+    def project_many(self, x, inputs, consumers):
+        raise AssertionError("not called without modules")
+
+    def state_dict(self):
+        return {"u": self.u}
+
+    def load_state_dict(self, state):
+        self.u = state["u"]
+
+    snapshot_state_dict, load_snapshot = state_dict, load_state_dict
+
+
+def test_an_add_on_enters_actor_and_critics_through_the_extra_input_interface():
+    torch.manual_seed(0)
+    extra = GivenU()
+    ag = make_agent("ddpg", OBS, ACT, torch.device("cpu"), DDPG_CFG, {}, 0, lambda skill: extra)
+    h = DDPG_CFG["hidden_dim"]
+    # u's columns of the first layer after each trunk: (4, H) for the actor, (4, 2H) the critic.
+    assert ag.actor.ref_weight.shape == (4, h) and ag.critic.heads.ref_weight.shape == (4, 2 * h)
+    obs = np.ones(OBS, np.float32)
+    a = ag.act(obs, {}, 10**6, eval_mode=True)
+    with torch.no_grad():  # the same layer by hand: [feature, u] @ [W_f; W_u] + b
+        feature = ag.actor.trunk(torch.as_tensor(obs)[None])
+        pre = ag.actor.policy[0](feature) + extra.u @ ag.actor.ref_weight
+        want = torch.tanh(ag.actor.policy[2](torch.relu(pre)))[0].numpy()
+    np.testing.assert_allclose(a, want, rtol=1e-6, atol=1e-7)
+    extra.u = -extra.u  # another u, another action
+    assert not np.allclose(ag.act(obs, {}, 10**6, eval_mode=True), a)
+    ag.update(batch(), 10**6, reward_free=False)
+    assert ag.state_dict()["given_u"]["u"] is extra.u

@@ -77,14 +77,14 @@ def test_relabelled_targets_are_the_teachers_act_time_means(run):
     for i in (0, 1, 137, EPISODE - 1, EPISODE + 1, 2 * EPISODE):
         j = int(np.flatnonzero(data.rows == i)[0])
         obs = ws.replay.obs[i]
-        mean = ws.agent.act(obs, {}, ws.counters.global_step, True, sr_keys=keys_all[i])
+        mean = ws.agent.act(obs, {}, ws.counters.global_step, True, extra_keys=keys_all[i])
         torch.testing.assert_close(data.target[j], torch.as_tensor(mean), atol=1e-5, rtol=1e-5)
         assert torch.equal(data.obs[j], torch.as_tensor(obs))
         # The references matter: other keys (from the second episode, when the memory held the
         # first; the first episode's keys are all -1) give another action.
         other_keys = keys_all[EPISODE + 1 + (i + 250) % EPISODE]
         assert not np.array_equal(other_keys, keys_all[i])
-        other = ws.agent.act(obs, {}, 0, True, sr_keys=other_keys)
+        other = ws.agent.act(obs, {}, 0, True, extra_keys=other_keys)
         assert not np.allclose(other, mean, atol=1e-4)
 
 
@@ -323,7 +323,7 @@ def test_skill_method_distils_with_its_skill(tmp_path):
         j = int(np.flatnonzero(data.rows == i)[0])
         meta = {"skill": ws.replay.extras["skill"][i]}
         keys = ws.replay.extras["sr_keys"][i]
-        mean = ws.agent.act(ws.replay.obs[i], meta, 0, True, sr_keys=keys)
+        mean = ws.agent.act(ws.replay.obs[i], meta, 0, True, extra_keys=keys)
         torch.testing.assert_close(data.target[j], torch.as_tensor(mean), atol=1e-5, rtol=1e-5)
         assert torch.equal(data.skill[j], torch.as_tensor(meta["skill"]))
     D.main([str(run_dir), *QUICK])

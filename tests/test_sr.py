@@ -18,10 +18,18 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from selfref.agents import METHODS, make_agent
+from selfref.agents import METHODS
 from selfref.errors import ConfigError
 from selfref.replay import ReplayBuffer
-from selfref.sr import Aggregator, PPOConfig, QueryModule, ReferenceMemory, SelfReference, SRConfig
+from selfref.sr import (
+    Aggregator,
+    PPOConfig,
+    QueryModule,
+    ReferenceMemory,
+    SelfReference,
+    SRConfig,
+    make_agent,
+)
 from selfref.sr.aggregate import mix, project_many
 from selfref.sr.memory import archive_size, normalise, top_k
 
@@ -759,7 +767,7 @@ def fill_replay(
     """Acting by the training loop's SR protocol (retrieve → act → add → record; the final
     state's ids at the end), with random states for the env. Returns the replay and the last
     SR metrics."""
-    sr, method = agent.sr, agent.method
+    sr, method = agent.extra, agent.method
     specs: dict[str, Any] = {}
     if agent.skill_dim:
         specs["skill"] = ((agent.skill_dim,), np.float32)
@@ -774,7 +782,7 @@ def fill_replay(
             ids, m = sr.retrieve(s, meta.get("skill"))
             metrics.update(m)
             keys = sr.transition_extras(ids)
-            a = agent.act(s, meta, 100, False, sr_keys=ids)
+            a = agent.act(s, meta, 100, False, extra_keys=ids)
             assert a.shape == (ACT,) and np.isfinite(a).all() and (np.abs(a) <= 1).all()
             s2 = rng.standard_normal(OBS).astype(np.float32)
             r = float(rng.random())
@@ -805,7 +813,7 @@ def test_finetuning_freezes_the_critic_aggregator_not_the_actors(freeze):
     fill_replay(pretrained, 4, rng)
     agent = sr_agent("rnd", cfg, seed=2)
     agent.init_from_pretrained(pretrained.snapshot_state_dict())
-    agent.sr.start_finetune(10)
+    agent.extra.start_finetune(10)
     for k, v in pretrained.critic.aggregator.state_dict().items():  # copied from the snapshot
         assert torch.equal(v, agent.critic.aggregator.state_dict()[k]), k
     replay, _ = fill_replay(agent, 3, rng)
@@ -834,13 +842,13 @@ def test_snapshot_round_trip_restores_memory_query_and_aggregators(tmp_path):
     cfg = sr_cfg("query", window=50)
     pre = sr_agent("rnd", cfg, archive=300, seed=1)
     fill_replay(pre, 8, rng, length=17)  # 144 states: the window (50) evicted several times
-    assert pre.sr.query.iteration > 0  # the query policy was trained
+    assert pre.extra.query.iteration > 0  # the query policy was trained
     path = tmp_path / "snap.pt"
     torch.save(pre.snapshot_state_dict(), path)
     snap = torch.load(path, weights_only=True)
     fresh = sr_agent("rnd", cfg, archive=777, seed=2)  # another archive size: ids must map
     fresh.init_from_pretrained(snap)
-    a, b = pre.sr.memory, fresh.sr.memory
+    a, b = pre.extra.memory, fresh.extra.memory
     assert (b.total, len(b), b.oldest_searchable) == (a.total, len(a), a.oldest_searchable)
     window = np.arange(a.oldest_searchable, a.total)
     np.testing.assert_array_equal(
@@ -858,8 +866,8 @@ def test_snapshot_round_trip_restores_memory_query_and_aggregators(tmp_path):
             mod_a, mod_b = getattr(mod_a, attr), getattr(mod_b, attr)
         for k, v in mod_a.state_dict().items():
             assert torch.equal(v, mod_b.state_dict()[k]), f"{part}.{k}"
-    for k, v in pre.sr.query.policy.state_dict().items():
-        assert torch.equal(v, fresh.sr.query.policy.state_dict()[k]), k
+    for k, v in pre.extra.query.policy.state_dict().items():
+        assert torch.equal(v, fresh.extra.query.policy.state_dict()[k]), k
 
 
 def test_snapshot_keeps_the_trajectories_of_the_oldest_keys():
@@ -898,7 +906,7 @@ def test_checkpoint_round_trip_continues_identically():
     buf.seek(0)
     b = sr_agent("rnd", cfg, archive=archive, seed=2)
     b.load_state_dict(torch.load(buf, weights_only=False))
-    ma, mb = a.sr.memory, b.sr.memory
+    ma, mb = a.extra.memory, b.extra.memory
     assert (mb.total, len(mb)) == (ma.total, len(ma))
     archived = np.arange(ma.total - ma.capacity + cfg.D, ma.total)[:, None]
     np.testing.assert_array_equal(mb.trajectory_ids(archived), ma.trajectory_ids(archived))
@@ -906,17 +914,19 @@ def test_checkpoint_round_trip_continues_identically():
     queries = rng.standard_normal((20, OBS)).astype(np.float32)
     for got, want in zip(mb.search(queries, 3), ma.search(queries, 3), strict=True):
         np.testing.assert_array_equal(got, want)
-    assert (b.sr.episodes, b.sr.query_episodes) == (a.sr.episodes, a.sr.query_episodes)
-    qa, qb = a.sr.query, b.sr.query
+    assert (b.extra.episodes, b.extra.query_episodes) == (a.extra.episodes, a.extra.query_episodes)
+    qa, qb = a.extra.query, b.extra.query
     assert (qb.filled, qb.iteration) == (qa.filled, qa.iteration) and qa.filled > 0
     for k in qa.buf:
         np.testing.assert_array_equal(qb.buf[k], qa.buf[k])
     # Continuing both gives the same numbers: SR rng, PPO update, DDPG update.
-    np.testing.assert_array_equal(ma.random_ids(4, 3, a.sr.rng), mb.random_ids(4, 3, b.sr.rng))
+    np.testing.assert_array_equal(
+        ma.random_ids(4, 3, a.extra.rng), mb.random_ids(4, 3, b.extra.rng)
+    )
     batch = replay.sample(32)
     for agent in (a, b):
         torch.manual_seed(123)
-        agent.sr.query.update(bootstrap_x=None)
+        agent.extra.query.update(bootstrap_x=None)
         agent.update(batch, 200, reward_free=True)
     for part in ("actor", "critic", "critic_target"):
         for k, v in getattr(a, part).state_dict().items():
@@ -943,10 +953,10 @@ def test_every_method_updates_with_sr(name, mode, requery):
     agent = sr_agent(name, sr_cfg(mode, requery=requery))
     pretrain = name != "ddpg"
     if pretrain:  # the query module's PPO reward is the intrinsic reward, as in the workspace
-        agent.sr.set_reward_fn(agent.method.compute_reward)
+        agent.extra.set_reward_fn(agent.method.compute_reward)
     replay, sr_metrics = fill_replay(agent, 4, rng, length=40)
     if mode == "query":  # 80 query steps: one PPO update of 64 happened
-        assert agent.sr.query.iteration == 1 and "sr/query_identity_loss" in sr_metrics
+        assert agent.extra.query.iteration == 1 and "sr/query_identity_loss" in sr_metrics
     assert all(np.isfinite(v) for v in sr_metrics.values()), sr_metrics
     if mode == "noise":
         assert "sr_keys" not in replay.extras and agent.actor.aggregator is None
@@ -996,7 +1006,7 @@ def test_requery_repeats_the_act_time_search_without_the_rows_own_episode(mode):
     pretraining episodes that query with s_t); the others match a brute-force search."""
     rng = np.random.default_rng(3)
     agent = sr_agent("rnd", sr_cfg(mode, requery=True, window=300), archive=400)
-    sr = agent.sr
+    sr = agent.extra
     replay, _ = fill_replay(agent, 4, rng, length=20)
     rows = np.arange(replay.size)
     first = replay.extras["sr_episode_first"][rows, 0]

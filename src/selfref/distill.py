@@ -33,10 +33,10 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
 from selfref import envs
-from selfref.agents import DDPG, make_agent
+from selfref.agents import DDPG
 from selfref.agents.ddpg import Actor
 from selfref.errors import ConfigError, first_line
-from selfref.sr import SRConfig
+from selfref.sr import SelfReference, SRConfig, make_agent, self_reference
 from selfref.sr.memory import archive_size
 from selfref.train.workspace import CHECKPOINT_FORMAT, CHECKPOINT_NAME
 from selfref.utils import (
@@ -70,6 +70,10 @@ class Teacher:
     result: dict[str, Any]
     replay: dict[str, Any]  # the checkpoint's replay state (written rows only)
     global_step: int
+
+    @property
+    def sr(self) -> SelfReference | None:
+        return self_reference(self.agent)
 
     @property
     def tag(self) -> str:
@@ -181,7 +185,7 @@ def transition_rows(episode: np.ndarray, capacity: int) -> np.ndarray:
 def relabel(teacher: Teacher, chunk: int = 4096) -> Relabelled:
     """The teacher's deterministic (eval-mode) action for every replay transition's state, with
     the references the run retrieved for that state at act time."""
-    agent, sr = teacher.agent, teacher.agent.sr
+    agent, sr = teacher.agent, teacher.sr
     assert sr is not None
     arrays = teacher.replay["arrays"]
     rows = transition_rows(arrays["episode"].numpy(), int(teacher.cfg.replay.capacity))
@@ -292,12 +296,12 @@ def evaluate(policy: Policy, env: envs.Env, episodes: int) -> Evaluation:
 
 def teacher_policy(teacher: Teacher, meta: dict[str, np.ndarray]) -> Policy:
     """As the run evaluated: the query module's mean query, evaluation states not stored."""
-    agent, sr = teacher.agent, teacher.agent.sr
+    agent, sr = teacher.agent, teacher.sr
     assert sr is not None
 
     def act(obs: np.ndarray) -> np.ndarray:
         keys, _ = sr.retrieve(obs, meta.get("skill"), explore=False, store=False)
-        return agent.act(obs, meta, teacher.global_step, True, sr_keys=keys)
+        return agent.act(obs, meta, teacher.global_step, True, extra_keys=keys)
 
     return act
 

@@ -695,7 +695,7 @@ def trace_queries(ws: Workspace, seed: int) -> QueryTrace:
         ids_2d, scores = sr.memory.search(query[None], sr.k)
         ids = ids_2d[0]
         cosine.append(float(scores[0][ids >= 0].mean()) if np.any(ids >= 0) else np.nan)
-        action = agent.act(obs, meta, ws.counters.global_step, True, sr_keys=ids)
+        action = agent.act(obs, meta, ws.counters.global_step, True, extra_keys=ids)
         states.append(obs.copy())
         queries.append(query)
         refs.append(sr.memory.trajectories(ids).reshape(sr.k, sr.D, -1))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -15,13 +16,13 @@ from selfref.agents.cic import CIC
 from selfref.agents.ddpg import DDPG
 from selfref.agents.diayn import DIAYN
 from selfref.agents.disagreement import Disagreement
+from selfref.agents.extra import ExtraInput, ExtraModule
 from selfref.agents.icm import ICM
 from selfref.agents.moss import MOSS
 from selfref.agents.proto import ProtoRL
 from selfref.agents.rnd import RND
 from selfref.agents.smm import SMM
 from selfref.errors import ConfigError, check_range
-from selfref.sr import SelfReference, SRConfig
 
 #: In the paper's order: knowledge-based, data-based, competence-based.
 _ORDER: tuple[type[URLMethod], ...] = (
@@ -92,22 +93,16 @@ def make_agent(
     ddpg: dict[str, Any],
     method_kwargs: dict[str, Any],
     num_expl_steps: int,
-    sr_cfg: SRConfig | None = None,
-    sr_archive: int = 0,
-    seed: int = 0,
+    extra: Callable[[int], ExtraInput] | None = None,
 ) -> DDPG:
-    """DDPG with the named method plugged in, and Self-Reference when `sr_cfg.enabled`
-    (`sr_archive`: how many past states its memory keeps addressable). `method_kwargs` are the
-    agent yaml's own keys."""
+    """DDPG with the named method plugged in. `method_kwargs` are the agent yaml's own keys;
+    `extra` builds an add-on's extra input given the method's skill width (Self-Reference:
+    `selfref.sr.make_agent`)."""
     check_agent(name)
     method = None
     if name != "ddpg":
         check_method_settings(name, method_kwargs)
         method = METHODS[name](obs_dim, action_dim, hidden_dim=ddpg["hidden_dim"], **method_kwargs)
-    sr = None
-    if sr_cfg is not None and sr_cfg.enabled:
-        skill_dim = method.skill_dim if method is not None else 0
-        sr = SelfReference(sr_cfg, obs_dim, skill_dim, device, max(sr_archive, sr_cfg.window), seed)
     return DDPG(
         obs_dim,
         action_dim,
@@ -119,7 +114,7 @@ def make_agent(
         stddev_schedule=ddpg["stddev_schedule"],
         stddev_clip=ddpg["stddev_clip"],
         num_expl_steps=num_expl_steps,
-        sr=sr,
+        extra=None if extra is None else extra(method.skill_dim if method is not None else 0),
     )
 
 
@@ -136,6 +131,8 @@ __all__ = [
     "RND",
     "SMM",
     "Disagreement",
+    "ExtraInput",
+    "ExtraModule",
     "ProtoRL",
     "URLMethod",
     "check_agent",

@@ -2,8 +2,9 @@
 
 `DDPG.update` is the only place a critic or an actor is stepped. URL methods plug in through
 `selfref.agents.base.URLMethod` (their reward and their own update); extra conditioning (a skill
-vector, the Self-Reference vector) enters the networks as optional inputs, so neither
-the networks nor the update change when a method or an add-on is composed with them.
+vector, an add-on's input such as Self-Reference's: `selfref.agents.extra`) enters the networks
+as optional inputs, so neither the networks nor the update change when a method or an add-on is
+composed with them.
 """
 
 from __future__ import annotations
@@ -17,10 +18,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from selfref.agents.base import URLMethod
+from selfref.agents.extra import ExtraInput, ExtraModule
 from selfref.errors import ConfigError
 from selfref.replay import Batch
-from selfref.sr import Aggregator, SelfReference
-from selfref.sr.aggregate import project_many
 from selfref.utils import make_adam, schedule, soft_update, weight_init
 
 
@@ -43,8 +43,9 @@ class Actor(nn.Module):
     """URLB's states actor: trunk Linear-LayerNorm-Tanh on [obs, skill] → Linear-ReLU on
     [feature, u] → Linear → tanh mean.
 
-    With Self-Reference, u is the reference vector: computed by the actor's own `aggregator` from
-    the retrieved states, or given directly (the `noise` ablation) when there is no aggregator."""
+    With an add-on (`selfref.agents.extra`), u is its extra input: its term is computed by the
+    actor's own `aggregator` module (Self-Reference: attention to the retrieved states), or u is
+    given directly when there is no module (SR's `noise` ablation)."""
 
     def __init__(
         self,
@@ -53,7 +54,7 @@ class Actor(nn.Module):
         hidden_dim: int,
         skill_dim: int = 0,
         ref_dim: int = 0,
-        aggregator: Aggregator | None = None,
+        aggregator: ExtraModule | None = None,
     ) -> None:
         super().__init__()
         self.trunk = nn.Sequential(
@@ -78,9 +79,8 @@ class Actor(nn.Module):
         self.aggregator = aggregator  # after weight_init: it keeps its own initialisation
 
     def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
-        """The reference vector's contribution to policy[0], u @ W: (B, hidden). The aggregator
-        computes it without forming u where folding pays (large batches; `project_many`). In
-        the `noise` ablation refs is u itself."""
+        """The extra input's contribution to policy[0], u @ W: (B, hidden), computed by the
+        module (SR's aggregator folds it without forming u where that pays), or refs is u."""
         if refs is None or self.ref_weight is None:
             return None
         if self.aggregator is None:
@@ -155,7 +155,7 @@ class Critic(nn.Module):
         hidden_dim: int,
         skill_dim: int = 0,
         ref_dim: int = 0,
-        aggregator: Aggregator | None = None,
+        aggregator: ExtraModule | None = None,
     ) -> None:
         super().__init__()
         self.trunk = nn.Sequential(
@@ -169,11 +169,11 @@ class Critic(nn.Module):
         self.aggregator = aggregator
 
     def reference(self, obs: Tensor, skill: Tensor | None, refs: Tensor | None) -> Tensor | None:
-        """The reference vector's contribution to both heads' first layer: (B, 2·hidden)."""
+        """The extra input's contribution to both heads' first layer: (B, 2·hidden)."""
         w = self.heads.ref_weight  # (U, 2·hidden)
         if refs is None or w is None:
             return None
-        if self.aggregator is None:  # `noise`: refs is u itself
+        if self.aggregator is None:  # refs is u itself
             return refs @ w
         return self.aggregator.project(_cat(obs, skill), refs, w)
 
@@ -213,10 +213,10 @@ class DDPG:
         stddev_schedule: float | str = 0.2,
         stddev_clip: float = 0.3,
         num_expl_steps: int = 0,
-        sr: SelfReference | None = None,
+        extra: ExtraInput | None = None,
     ) -> None:
         self.obs_dim, self.action_dim, self.hidden_dim = obs_dim, action_dim, hidden_dim
-        self.sr = sr
+        self.extra = extra
         self.critic_aggregator_frozen = False
         self._critic_ref_term: Tensor | None = None
         self.device = device
@@ -228,30 +228,20 @@ class DDPG:
         self.num_expl_steps = num_expl_steps
         self.lr = lr
 
-        ref_dim = sr.cfg.ref_dim if sr is not None else 0
+        ref_dim = extra.dim if extra is not None else 0
         self.actor = Actor(
-            obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._aggregator()
+            obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._extra_module()
         ).to(device)
         self.critic = Critic(
-            obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._aggregator()
+            obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._extra_module()
         ).to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_opt = make_adam(self.actor.parameters(), lr)
         self.critic_opt = make_adam(self.critic.parameters(), lr)
 
-    def _aggregator(self) -> Aggregator | None:
-        if self.sr is None or not self.sr.uses_ids:
-            return None  # no SR, or the `noise` ablation (u ~ N(0, 1) needs no aggregator)
-        c = self.sr.cfg
-        return Aggregator(
-            self.obs_dim + self.skill_dim,
-            self.obs_dim,
-            c.D,
-            c.ref_dim,
-            c.heads,
-            c.encoder,
-            c.out_proj,
-        )
+    def _extra_module(self) -> ExtraModule | None:
+        """A network's own module of the add-on, reading [obs, skill]."""
+        return None if self.extra is None else self.extra.module(self.obs_dim + self.skill_dim)
 
     @property
     def name(self) -> str:
@@ -264,20 +254,20 @@ class DDPG:
         meta: dict[str, np.ndarray],
         step: int,
         eval_mode: bool,
-        sr_keys: np.ndarray | None = None,
+        extra_keys: np.ndarray | None = None,
     ) -> np.ndarray:
         """Uniform random during the first `num_expl_steps` (unless the method is searching
-        skills by return in finetuning), then mean (+ noise unless eval). With SR, `sr_keys`
-        are the key ids retrieved for `obs`."""
+        skills by return in finetuning), then mean (+ noise unless eval). With an add-on,
+        `extra_keys` is what the loop stored for the step (SR: the key ids retrieved for
+        `obs`)."""
         if not eval_mode and not self.policy_acts(step):
             return np.random.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
         with torch.inference_mode():
             obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
             skill = self._skill_tensor(meta)
             refs = None
-            if self.sr is not None:
-                keys = None if sr_keys is None else torch.as_tensor(sr_keys)[None]
-                refs = self.sr.references(keys, 1, evaluating=eval_mode)
+            if self.extra is not None:
+                refs = self.extra.act_inputs(extra_keys, evaluating=eval_mode)
             mu = self.actor(obs_t, skill, refs)
             action = mu if eval_mode else noisy_action(mu, self.stddev(step), None)
         return action[0].cpu().numpy()
@@ -310,38 +300,20 @@ class DDPG:
         else:
             metrics["train/extr_reward"] = reward.mean().item()
         skill = batch.extras.get("skill")
-        refs, next_refs = self.references(batch)
+        refs = next_refs = None
+        if self.extra is not None:
+            refs, next_refs = self.extra.batch_inputs(batch)
         metrics.update(self.update_critic(batch, reward, skill, step, refs, next_refs))
         metrics.update(self.update_actor(batch.obs, skill, step, refs))
         soft_update(self.critic_target, self.critic, self.critic_target_tau)
         return metrics
 
-    def references(self, batch: Batch) -> tuple[Tensor | None, Tensor | None]:
-        """The retrieved states for `obs` and for the n-step next state: gathered from the key
-        ids stored at act time, or searched again (`sr.requery`)."""
-        if self.sr is None:
-            return None, None
-        b = batch.obs.shape[0]
-        keys: Tensor | None
-        next_keys: Tensor | None
-        if self.sr.cfg.requery and self.sr.uses_ids:
-            keys = self.sr.requery(batch.obs, batch.extras.get("skill"), batch.extras)
-            next_keys = self.sr.requery(
-                batch.next_obs, batch.next_extras.get("skill"), batch.next_extras
-            )
-        else:
-            keys, next_keys = batch.extras.get("sr_keys"), batch.next_extras.get("sr_keys")
-        if keys is not None and next_keys is not None:  # one gather for both
-            both = self.sr.references(torch.cat([keys, next_keys]), 2 * b)
-            return both[:b], both[b:]
-        return self.sr.references(keys, b), self.sr.references(next_keys, b)
-
     def next_reference_terms(
         self, next_obs: Tensor, skill: Tensor | None, next_refs: Tensor | None
     ) -> tuple[Tensor | None, Tensor | None]:
-        """The actor's and the target critic's reference terms for the next state. Both
-        aggregators attend from [s', skill] to the same retrieved states, so one attention
-        with their heads side by side serves both (`selfref.sr.aggregate.project_many`)."""
+        """The actor's and the target critic's extra-input terms for the next state. Both
+        modules read [s', skill] and the same inputs, so the add-on may compute them together
+        (SR: one attention with their heads side by side, `ExtraInput.project_many`)."""
         actor_agg, target_agg = self.actor.aggregator, self.critic_target.aggregator
         wa, wt = self.actor.ref_weight, self.critic_target.heads.ref_weight
         if next_refs is None or actor_agg is None or target_agg is None or wa is None or wt is None:
@@ -349,8 +321,11 @@ class DDPG:
                 self.actor.reference(next_obs, skill, next_refs),
                 self.critic_target.reference(next_obs, skill, next_refs),
             )
+        assert self.extra is not None
         x = _cat(next_obs, skill)
-        actor_term, target_term = project_many(x, next_refs, [(actor_agg, wa), (target_agg, wt)])
+        actor_term, target_term = self.extra.project_many(
+            x, next_refs, [(actor_agg, wa), (target_agg, wt)]
+        )
         return actor_term, target_term
 
     def update_critic(
@@ -375,7 +350,7 @@ class DDPG:
             target = reward + batch.discount * target_q
         ref_term = self.critic.reference(batch.obs, skill, refs)
         q = self.critic(batch.obs, batch.action, skill, ref_term=ref_term)
-        if self.sr is not None and self.sr.cfg.reuse_critic_reference and ref_term is not None:
+        if self.extra is not None and self.extra.reuse_critic_term and ref_term is not None:
             self._critic_ref_term = ref_term.detach()
         loss = F.mse_loss(q, target.unsqueeze(0).expand_as(q)) * q.shape[0]  # sum of the two
         self.critic_opt.zero_grad(set_to_none=True)
@@ -419,22 +394,22 @@ class DDPG:
         }
         if self.method is not None:
             state["method"] = self.method.full_state_dict()
-        if self.sr is not None:
-            state["sr"] = self.sr.state_dict()
+        if self.extra is not None:
+            state[self.extra.state_key] = self.extra.state_dict()
             state["critic_aggregator_frozen"] = self.critic_aggregator_frozen
         return state
 
     def snapshot_state_dict(self) -> dict[str, Any]:
         """Networks only (what finetuning needs), without optimiser moments; with SR also the
-        query policy and the retrievable reference memory."""
+        query policy and the retrievable reference memory (the add-on's snapshot state)."""
         state: dict[str, Any] = {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
         }
         if self.method is not None:
             state["method"] = self.method.full_state_dict()
-        if self.sr is not None:
-            state["sr"] = self.sr.snapshot_state_dict()
+        if self.extra is not None:
+            state[self.extra.state_key] = self.extra.snapshot_state_dict()
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -445,8 +420,8 @@ class DDPG:
         self.critic_opt.load_state_dict(state["critic_opt"])
         if self.method is not None and "method" in state:
             self.method.load_full_state_dict(state["method"])
-        if self.sr is not None:
-            self.sr.load_state_dict(state["sr"])
+        if self.extra is not None:
+            self.extra.load_state_dict(state[self.extra.state_key])
             if state.get("critic_aggregator_frozen"):
                 self._freeze_critic_aggregator()
 
@@ -479,11 +454,11 @@ class DDPG:
             self.critic_target.load_state_dict(self.critic.state_dict())
         if self.method is not None and method and "method" in state:
             self.method.load_full_state_dict(state["method"])
-        if self.sr is not None:
-            if "sr" not in state:
-                raise RuntimeError("the snapshot was pretrained without Self-Reference")
-            self.sr.load_snapshot(state["sr"])
-        if self.sr is not None and self.sr.cfg.freeze_critic_aggregator:
+        if self.extra is not None:
+            if self.extra.state_key not in state:
+                raise RuntimeError(f"the snapshot was pretrained without {self.extra.display_name}")
+            self.extra.load_snapshot(state[self.extra.state_key])
+        if self.extra is not None and self.extra.freeze_pretrained_critic:
             self._freeze_critic_aggregator()
 
     def _freeze_critic_aggregator(self) -> None:

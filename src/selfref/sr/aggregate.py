@@ -35,6 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from selfref.agents.extra import ExtraModule
+
 ENCODERS = ("linear", "mlp")
 
 
@@ -51,7 +53,7 @@ class Folded:
     value_bias: Tensor  # (…, 1, out)
 
 
-class Aggregator(nn.Module):
+class Aggregator(ExtraModule):
     def __init__(
         self,
         in_dim: int,

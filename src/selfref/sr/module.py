@@ -3,16 +3,16 @@
 At act time `retrieve` forms a query (learned, the state itself, or none), searches the reference
 memory and returns k key ids; the training loop stores them with the transition. Inside an update
 `references` turns stored ids into the (B, k·D, obs_dim) states the aggregators attend to (or,
-in the `noise` ablation, draws the N(0, 1) reference vector itself). The aggregators live in the
-actor and the critic (`selfref.agents.ddpg`), so they are saved, copied to the target critic and
-optimised with them.
+in the `noise` ablation, draws the N(0, 1) reference vector itself). `SelfReference` is the
+backbone's `selfref.agents.extra.ExtraInput`: it gives each of the actor and the critic an
+aggregator of its own, so they are saved, copied to the target critic and optimised with them.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, ClassVar
 
@@ -20,9 +20,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from selfref.agents.extra import ExtraModule
 from selfref.errors import ConfigError, check_range
 from selfref.replay import Batch
-from selfref.sr.aggregate import ENCODERS
+from selfref.sr.aggregate import ENCODERS, Aggregator, project_many
 from selfref.sr.memory import BACKENDS, ReferenceMemory
 from selfref.sr.query import PPOConfig, QueryModule
 
@@ -166,6 +167,12 @@ def _integer_at_least(name: str, value: Any, low: int, shown: str | None = None)
 
 
 class SelfReference:
+    """Self-Reference for one agent: its memory, its query module, and the extra input of the
+    agent's networks (`selfref.agents.extra.ExtraInput`)."""
+
+    state_key: ClassVar[str] = "sr"
+    display_name: ClassVar[str] = "Self-Reference"
+
     def __init__(
         self,
         cfg: SRConfig,
@@ -294,6 +301,58 @@ class SelfReference:
             "sr/query_episode_frac": self.query_episodes / self.episodes,
             "sr/memory_size": float(len(self.memory)),
         }
+
+    # ------------------------------------------------- the backbone's extra input (ExtraInput)
+    @property
+    def dim(self) -> int:
+        return self.cfg.ref_dim
+
+    @property
+    def reuse_critic_term(self) -> bool:
+        return self.cfg.reuse_critic_reference
+
+    @property
+    def freeze_pretrained_critic(self) -> bool:
+        return self.cfg.freeze_critic_aggregator
+
+    def module(self, in_dim: int) -> Aggregator | None:
+        """A network's aggregator, attending from its [obs, skill]; the `noise` ablation needs
+        none (u ~ N(0, 1) is the input itself)."""
+        if not self.uses_ids:
+            return None
+        c = self.cfg
+        return Aggregator(in_dim, self.obs_dim, c.D, c.ref_dim, c.heads, c.encoder, c.out_proj)
+
+    def act_inputs(self, keys: np.ndarray | None, evaluating: bool) -> Tensor:
+        ids = None if keys is None else torch.as_tensor(keys)[None]
+        return self.references(ids, 1, evaluating=evaluating)
+
+    def batch_inputs(self, batch: Batch) -> tuple[Tensor, Tensor]:
+        """The retrieved states for `obs` and for the n-step next state: gathered from the key
+        ids stored at act time, or searched again (`sr.requery`)."""
+        b = batch.obs.shape[0]
+        keys: Tensor | None
+        next_keys: Tensor | None
+        if self.cfg.requery and self.uses_ids:
+            keys = self.requery(batch.obs, batch.extras.get("skill"), batch.extras)
+            next_keys = self.requery(
+                batch.next_obs, batch.next_extras.get("skill"), batch.next_extras
+            )
+        else:
+            keys, next_keys = batch.extras.get("sr_keys"), batch.next_extras.get("sr_keys")
+        if keys is not None and next_keys is not None:  # one gather for both
+            both = self.references(torch.cat([keys, next_keys]), 2 * b)
+            return both[:b], both[b:]
+        return self.references(keys, b), self.references(next_keys, b)
+
+    def project_many(
+        self, x: Tensor, inputs: Tensor, consumers: Sequence[tuple[ExtraModule, Tensor]]
+    ) -> list[Tensor]:
+        aggregators = []
+        for agg, weight in consumers:
+            assert isinstance(agg, Aggregator)
+            aggregators.append((agg, weight))
+        return project_many(x, inputs, aggregators)
 
     # ------------------------------------------------------------------------------- updates
     def references(self, ids: Tensor | None, batch_size: int, evaluating: bool = False) -> Tensor:

@@ -25,7 +25,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs
-from selfref.agents import DDPG, check_agent, check_method_settings, make_agent
+from selfref.agents import DDPG, check_agent, check_method_settings
 from selfref.config import changed_settings
 from selfref.envs.wrapper import TimeStep
 from selfref.errors import (
@@ -37,7 +37,7 @@ from selfref.errors import (
     first_line,
 )
 from selfref.replay import Batch, ReplayBuffer
-from selfref.sr import SRConfig
+from selfref.sr import SRConfig, make_agent, self_reference
 from selfref.sr.memory import archive_size
 from selfref.sr.module import ppo_iterations
 from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
@@ -336,7 +336,7 @@ class Workspace:
             ),
             seed=cfg.seed,
         )
-        self.sr = self.agent.sr
+        self.sr = self_reference(self.agent)
         if self.sr is not None:
             steps = cfg.num_train_frames // self.action_repeat
             if self.pretrain:
@@ -605,7 +605,7 @@ class Workspace:
                         time_step.observation, meta.get("skill"), explore=False, store=False
                     )
                 action = self.agent.act(
-                    time_step.observation, meta, self.counters.global_step, True, sr_keys=keys
+                    time_step.observation, meta, self.counters.global_step, True, extra_keys=keys
                 )
                 time_step = self.eval_env.step(self._check_action(action))
                 if recording:
@@ -742,7 +742,7 @@ class Workspace:
                 keys = sr.transition_extras(ids)
                 self.logger.add_metrics(sr_metrics)
             action = agent.act(
-                time_step.observation, meta, c.global_step, False, sr_keys=keys.get("sr_keys")
+                time_step.observation, meta, c.global_step, False, extra_keys=keys.get("sr_keys")
             )
             t1 = clock()
             if self.drift is not None and agent.policy_acts(c.global_step):
