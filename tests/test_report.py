@@ -467,12 +467,12 @@ def test_runs_with_videos_show_their_curve_and_last_video(tmp_path: Path, capsys
 
 def test_results_no_episode_can_have_are_unparseable_not_a_crash(tmp_path: Path) -> None:
     good = write_result(tmp_path, "rnd", False, "walker_stand", 0, 900.0) / "result.json"
-    assert report._parse_result(good).score == 900.0
+    assert report.parse_result(good).score == 900.0
     nested = tmp_path / "nested.json"
     nested.write_text("[" * 100_000 + "]" * 100_000)  # json.loads recurses past the limit
     with pytest.raises(ValueError, match="nested too deeply"):
-        report._parse_result(nested)
+        report.parse_result(nested)
     huge = tmp_path / "huge.json"
     huge.write_text(good.read_text().replace("900.0", "1e308"))
     with pytest.raises(ValueError, match=r"'score' is 1e\+308 \(valid: a finite return"):
-        report._parse_result(huge)
+        report.parse_result(huge)

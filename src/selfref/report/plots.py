@@ -1,0 +1,212 @@
+"""The report's figures: aggregates, profiles, per-task curves, per-run curves and videos."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+from selfref.report.model import METRICS, Group, Report, Result, scope_name
+
+
+def _colours(report: Report) -> dict[Group, tuple[float, float, float, float]]:
+    """tab20's pairs: one hue per method, light without SR and dark with it."""
+    import matplotlib
+
+    tab20 = matplotlib.colormaps["tab20"]
+    bases = sorted({(g.agent, g.pretrain_frames) for g in report.groups})
+    index = {b: i % 10 for i, b in enumerate(bases)}
+    return {
+        g: tab20(2 * index[(g.agent, g.pretrain_frames)] + (0 if g.sr else 1))
+        for g in report.groups
+    }
+
+
+def _save(fig: Any, out: Path, stem: str) -> list[str]:
+    fig.savefig(out / f"{stem}.png", dpi=120, bbox_inches="tight")
+    fig.savefig(out / f"{stem}.pdf", bbox_inches="tight", metadata={"CreationDate": None})
+    return [f"{stem}.png", f"{stem}.pdf"]
+
+
+def plot_aggregates(report: Report, out: Path, scope: str) -> list[str]:
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    # rliable draws the first algorithm at the bottom: reverse, so the figure reads top-down.
+    chosen = sorted(
+        (a for a in report.aggregates if a.scope == scope),
+        key=lambda a: a.group.pair_key,
+        reverse=True,
+    )
+    if not chosen:
+        return []
+    colours = _colours(report)
+    names = [report.labels[a.group] for a in chosen]
+    fig, _ = plot_utils.plot_interval_estimates(
+        {report.labels[a.group]: a.point for a in chosen},
+        {report.labels[a.group]: a.interval for a in chosen},
+        metric_names=list(METRICS),
+        algorithms=names,
+        colors={report.labels[a.group]: colours[a.group] for a in chosen},
+        xlabel=f"Expert-normalised score ({scope_name(scope)})",
+        xlabel_y_coordinate=-max(0.1, 1.5 / len(chosen)),  # ~0.55 in below the axes
+    )
+    files = _save(fig, out, f"aggregates_{scope}")
+    plt.close(fig)
+    return files
+
+
+def plot_profiles(report: Report, out: Path) -> list[str]:
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    if not report.profiles:
+        return []
+    colours = _colours(report)
+    fig, axes = plt.subplots(
+        1, len(report.scopes), figsize=(4.5 * len(report.scopes), 3.8), squeeze=False
+    )
+    for ax, scope in zip(axes[0], report.scopes, strict=True):
+        chosen = sorted(
+            (p for p in report.profiles if p.scope == scope), key=lambda p: p.group.pair_key
+        )
+        plot_utils.plot_performance_profiles(
+            {report.labels[p.group]: p.profile for p in chosen},
+            chosen[0].taus,
+            performance_profile_cis={report.labels[p.group]: p.interval for p in chosen},
+            ax=ax,
+            colors={report.labels[p.group]: colours[p.group] for p in chosen},
+            linestyles={report.labels[p.group]: "-" if p.group.sr else "--" for p in chosen},
+            xlabel=r"Expert-normalised score $\tau$",
+            ylabel=r"Fraction of runs with score $> \tau$" if scope == report.scopes[0] else "",
+            labelsize="medium",
+            ticklabelsize="medium",
+        )
+        ax.set_title(scope_name(scope))
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(
+        handles,
+        names,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 0.0),
+        ncol=min(6, len(names)),
+        frameon=False,
+    )
+    files = _save(fig, out, "profiles")
+    plt.close(fig)
+    return files
+
+
+def plot_tasks(report: Report, out: Path) -> list[str]:
+    """Raw scores per task, each method's SR settings side by side, standard-error bars."""
+    import matplotlib.pyplot as plt
+
+    colours = _colours(report)
+    bases = sorted({(g.agent, g.pretrain_frames) for g in report.groups})
+    variants = sorted(
+        {(g.sr, g.sr_mode) for g in report.groups},
+        key=lambda v: (v[0], v[1] != "query", v[1] or ""),
+    )
+    hatches = ["", "", "//", "..", "xx", "\\\\"]
+    width = 0.8 / len(variants)
+    panel_width = 0.35 * len(bases) * len(variants) + 1.5
+    ncols = max(1, min(4, len(report.tasks), int(20 // panel_width)))  # at most ~20 in wide
+    nrows = math.ceil(len(report.tasks) / ncols)
+    fig, axes = plt.subplots(
+        nrows, ncols, figsize=(panel_width * ncols, 3.0 * nrows), squeeze=False
+    )
+    base_names = [Group(a, False, None, f).label(report.with_frames) for a, f in bases]
+    for ax, task in zip(axes.flat, report.tasks, strict=False):
+        for j, (sr, mode) in enumerate(variants):
+            for i, (agent, frames) in enumerate(bases):
+                g = Group(agent, sr, mode, frames)
+                s = report.stats.get((g, task))
+                if s is None:
+                    continue
+                ax.bar(
+                    i + (j - (len(variants) - 1) / 2) * width,
+                    s.mean,
+                    width,
+                    yerr=s.se or 0.0,
+                    color=colours[g],
+                    hatch=hatches[j % len(hatches)],
+                    edgecolor="k",
+                    linewidth=0.4,
+                    capsize=2,
+                )
+        ax.set_title(task, fontsize="medium")
+        ax.set_xticks(range(len(bases)))
+        ax.set_xticklabels(base_names, rotation=60, ha="right", fontsize="small")
+        ax.spines[["top", "right"]].set_visible(False)
+    for ax in axes.flat[len(report.tasks) :]:
+        ax.set_visible(False)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("score (episode return)")
+    from matplotlib.patches import Patch
+
+    legend = [
+        Patch(
+            facecolor="0.85" if not sr else "0.45",
+            hatch=hatches[j % len(hatches)],
+            edgecolor="k",
+            label="no SR" if not sr else ("SR" if mode == "query" else f"SR-{mode}"),
+        )
+        for j, (sr, mode) in enumerate(variants)
+    ]
+    fig.legend(
+        handles=legend,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 1.0),
+        ncol=len(legend),
+        frameon=False,
+    )
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / fig.get_figheight()))  # room for the legend
+    files = _save(fig, out, "tasks")
+    plt.close(fig)
+    return files
+
+
+# ------------------------------------------------------------------------------------ output
+
+
+def last_video(result: Result) -> Path | None:
+    """The run's last evaluation video (`save_video`), if it saved any: the highest frame."""
+    videos = [p for p in (result.path.parent / "eval_video").glob("*.mp4") if p.stem.isdigit()]
+    return max(videos, key=lambda p: int(p.stem)) if videos else None
+
+
+def plot_run_curves(report: Report, out: Path) -> list[tuple[Result, str, str]]:
+    """For each run with an evaluation video: its evaluation curve (eval.csv) as a small PNG and
+    the video copied beside it. Returns (run, curve png, video) by file name."""
+    import shutil
+
+    import matplotlib.pyplot as plt
+
+    made = []
+    for r in sorted(report.results, key=lambda r: (r.task, report.labels[r.group], r.seed)):
+        video = last_video(r)
+        if video is None:
+            continue
+        # finetune/<task>/<run name>/pt<frames>/seed<n>: unique per run in a sweep's layout
+        name = "run_" + "_".join(r.path.parent.parts[-4:])
+        name = "".join(c if c.isalnum() or c in "_-" else "_" for c in name)
+        frames, returns = [], []
+        eval_csv = r.path.parent / "eval.csv"
+        if eval_csv.is_file():
+            with eval_csv.open(newline="") as f:
+                for row in csv.DictReader(f):
+                    frames.append(float(row["frame"]))
+                    returns.append(float(row["episode_reward"]))
+        fig, ax = plt.subplots(figsize=(4.0, 2.6))
+        ax.plot(frames, returns, marker="o", markersize=3)
+        ax.set_xlabel("finetuning frames")
+        ax.set_ylabel("evaluation return")
+        ax.set_title(f"{report.labels[r.group]}, {r.task}, seed {r.seed}", fontsize="small")
+        ax.spines[["top", "right"]].set_visible(False)
+        fig.tight_layout()
+        fig.savefig(out / f"{name}.png", dpi=100)
+        plt.close(fig)
+        shutil.copyfile(video, out / f"{name}.mp4")
+        made.append((r, f"{name}.png", f"{name}.mp4"))
+    return made
