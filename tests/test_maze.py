@@ -386,7 +386,7 @@ def test_tiny_real_run_and_reuse(
     # Each finished pretraining run left its visited positions beside its summary: the
     # replay's own rows, in order. Without the checkpoint the figures come out the same.
     plain = next((root / "pretrain" / "point_mass_maze").glob("apt/seed0"))
-    from selfref.train.workspace import CHECKPOINT_NAME
+    from selfref.train.checkpoint import CHECKPOINT_NAME
 
     replay = torch.load(plain / CHECKPOINT_NAME, weights_only=False)["replay"]
     with np.load(plain / maze.VISITED_NAME) as small:

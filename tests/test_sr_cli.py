@@ -18,7 +18,8 @@ from helpers import kill_after_checkpoint_and_resume
 
 from selfref.agents import METHODS
 from selfref.errors import ConfigError
-from selfref.train.workspace import Workspace, snapshot_path
+from selfref.train.checkpoint import snapshot_path
+from selfref.train.workspace import Workspace
 
 MAZE = "point_mass_maze"
 TASK = "point_mass_maze_reach_top_left"

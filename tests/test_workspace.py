@@ -16,7 +16,8 @@ from conftest import compose_cfg
 from helpers import kill_after_checkpoint_and_resume
 
 from selfref.errors import ConfigError, NonFiniteError, WriteFailed
-from selfref.train.workspace import Workspace, snapshot_path
+from selfref.train.checkpoint import snapshot_path
+from selfref.train.workspace import Workspace
 from selfref.utils import CorruptFileError, atomic_torch_save, verified_torch_load
 
 MAZE = "point_mass_maze"
@@ -383,7 +384,7 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path, tiny):
 def test_snapshot_round_trip_restores_pretrained_networks(tmp_path, tiny):
     pre = pretrain(tmp_path, tiny)
     snap_file = snapshot_path(tmp_path / "pretrain", MAZE, "rnd", 0, 2000)
-    from selfref.train.workspace import load_snapshot
+    from selfref.train.checkpoint import load_snapshot
 
     snap = load_snapshot(snap_file, "rnd", MAZE, hidden_dim=32)
     assert snap["frames"] == 2000 and snap["seed"] == 0 and snap["sr"] is False

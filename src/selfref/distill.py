@@ -38,7 +38,7 @@ from selfref.agents.ddpg import Actor
 from selfref.errors import ConfigError, first_line
 from selfref.sr import SelfReference, SRConfig, make_agent, self_reference
 from selfref.sr.memory import archive_size
-from selfref.train.workspace import CHECKPOINT_FORMAT, CHECKPOINT_NAME
+from selfref.train.checkpoint import CHECKPOINT_NAME, read_checkpoint
 from selfref.utils import (
     atomic_torch_save,
     atomic_write_text,
@@ -46,7 +46,6 @@ from selfref.utils import (
     make_adam,
     pick_device,
     set_seed,
-    verified_torch_load,
 )
 
 RESULT_NAME = "distill.json"
@@ -116,11 +115,7 @@ def load_teacher(run_dir: str | Path, device: torch.device) -> Teacher:
     """The agent (networks, method, SR query module and reference memory) as it finished."""
     run = check_run(run_dir)
     path = run / CHECKPOINT_NAME
-    ckpt = verified_torch_load(  # our own checkpoint format: RNG states (numpy objects)
-        path, "rerun the teacher's finetuning with keep_checkpoint=true", weights_only=False
-    )
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{path} is not a selfref checkpoint")
+    ckpt = read_checkpoint(path, "rerun the teacher's finetuning with keep_checkpoint=true")
     result = json.loads((run / "result.json").read_text())
     cfg = OmegaConf.create(ckpt["config"])
     assert isinstance(cfg, DictConfig)

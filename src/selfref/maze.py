@@ -44,7 +44,6 @@ from omegaconf import DictConfig, OmegaConf
 from selfref import config as selfref_config
 from selfref.config import changed_settings
 from selfref.errors import ConfigError, first_line
-from selfref.utils import verified_torch_load
 
 if TYPE_CHECKING:
     from selfref.train.workspace import Workspace
@@ -253,7 +252,7 @@ def save_visited(run: VisitedStates, path: Path) -> None:
 def load_visited(run_dir: Path) -> VisitedStates:
     """The visited states of a finished run: its `visited.npz` when there is one, else its kept
     final checkpoint's replay (and then it writes the `visited.npz`)."""
-    from selfref.train.workspace import CHECKPOINT_NAME
+    from selfref.train.checkpoint import CHECKPOINT_NAME
 
     small = run_dir / VISITED_NAME
     if small.is_file():
@@ -271,14 +270,14 @@ def load_visited(run_dir: Path) -> VisitedStates:
 
 
 def _visited_from_checkpoint(path: Path, run_dir: Path) -> VisitedStates:
+    from selfref.train.checkpoint import read_checkpoint
+
     if not path.is_file():
         raise ConfigError(
             f"{run_dir} has no {path.name} (it ran with keep_checkpoint=false); "
             "delete the run directory so that `selfref maze` reruns it"
         )
-    ckpt = verified_torch_load(  # ours: holds RNG states
-        path, "delete the run directory so that `selfref maze` reruns it", weights_only=False
-    )
+    ckpt = read_checkpoint(path, "delete the run directory so that `selfref maze` reruns it")
     replay, cfg = ckpt["replay"], ckpt["config"]
     arrays = replay["arrays"]
     written = int(replay["num_transitions"]) + int(replay["num_episodes"])

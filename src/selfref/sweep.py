@@ -331,7 +331,7 @@ def expand(stage: Stage, overrides: Sequence[str]) -> list[list[str]]:
 def _describe(stage: Stage, overrides: list[str], cfg: DictConfig) -> Run:
     from selfref.agents import check_agent
     from selfref.sr import SRConfig
-    from selfref.train.workspace import snapshot_path
+    from selfref.train.checkpoint import snapshot_path
 
     check_agent(cfg.agent.name, pretrain=stage.phase == "pretrain")
     sr = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
