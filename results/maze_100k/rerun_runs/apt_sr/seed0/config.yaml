@@ -4,6 +4,9 @@ action_repeat: 1
 num_seed_frames: 4000
 root_dir: /work/runs/maze
 tensorboard: false
+use_wandb: false
+wandb_project: selfref
+save_video: false
 torch_threads: 1
 matmul_precision: highest
 checkpoint_every_frames: 10000
