@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from fake_env import fake_env  # noqa: F401  (a fixture: loop tests on a tiny stand-in env)
 from hydra import compose, initialize_config_dir
 
 from selfref.config import CONFIG_PATH

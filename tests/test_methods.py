@@ -4,8 +4,10 @@ pretrain → finetune run of the training loop on point_mass_maze (tiny networks
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from conftest import compose_cfg
@@ -66,19 +68,27 @@ def test_one_pretraining_update_through_the_backbone(name):
 
 
 @pytest.mark.parametrize("name", ALL)
-def test_pretrain_then_finetune_runs_for_every_method(name, tmp_path, tiny):
+def test_pretrain_then_finetune_runs_for_every_method(name, tmp_path, tiny, fake_env):
+    """Through the loop on the fake environment (100-step episodes): 401 pretraining updates
+    and 201 finetuning ones (from the 200th frame on), then a finite score."""
     common = [f"agent={name}", f"root_dir={tmp_path}", *tiny, "ddpg.batch_size=64"]
+    common.append("num_seed_frames=200")
     pre = compose_cfg(
         "pretrain",
-        ["domain=point_mass_maze", "num_train_frames=2000", "snapshots=[2000]", *common],
+        ["domain=point_mass_maze", "num_train_frames=600", "snapshots=[600]", *common],
     )
-    Workspace(pre, pre.run_dir).run()
+    summary = Workspace(pre, pre.run_dir).run()
+    assert summary is not None and summary["pretrain_frames"] == 600
+    train = pd.read_csv(Path(pre.run_dir) / "train.csv")
+    assert train["frame"].tolist() == [100, 200, 300, 400, 500, 600]
+    # Updates start at the step that completes the seed frames: the second episode's last.
+    assert train["train/intr_reward"].notna().tolist() == [False] + [True] * 5
     fin = compose_cfg(
         "finetune",
         [
             "task=point_mass_maze_reach_top_left",
-            "num_train_frames=1000",
-            "snapshot_ts=2000",
+            "num_train_frames=400",
+            "snapshot_ts=600",
             "eval_every_frames=0",
             "num_eval_episodes=1",
             *common,
@@ -86,6 +96,7 @@ def test_pretrain_then_finetune_runs_for_every_method(name, tmp_path, tiny):
     )
     result = Workspace(fin, fin.run_dir).run()
     assert result is not None and result["agent"] == name and np.isfinite(result["score"])
+    assert result["pretrain_frames"] == 600 and result["finetune_frames"] == 400
 
 
 @pytest.mark.slow

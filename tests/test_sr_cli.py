@@ -75,17 +75,58 @@ def check_finetune_outputs(run: Path, name: str, pretrained: bool) -> dict:
 
 
 # ------------------------------------------------------------------- 13. smoke runs in-process
+#: The same checks on the fake environment (tests/fake_env.py): at action_repeat=2 an episode is
+#: 50 steps, 51 states in the memory; a 60-state window fills in the second episode and a
+#: 32-step rollout mid-episode.
+FAKE_SR = [o for o in SR if not o.startswith(("sr.window=", "sr.ppo.num_steps="))] + [
+    "sr.window=60",
+    "sr.ppo.num_steps=32",
+]
+FAKE_TAG = TAG.replace("window600", "window60").replace("num_steps128", "num_steps32")
+
+
 @pytest.mark.parametrize("name", ["ddpg", *sorted(n for n in METHODS if n != "rnd")])
-def test_pretrain_then_finetune_with_sr(name, tmp_path):
-    """rnd runs through the real CLI below; the others in-process (same code path)."""
-    common = [f"agent={name}", f"root_dir={tmp_path}", *TINY, *SR]
+def test_pretrain_then_finetune_with_sr(name, tmp_path, fake_env):
+    """Every method (rnd: through the real CLI and env below) and DDPG from scratch, in-process
+    on the fake environment: 4 pretraining episodes (snapshot after 2), 2 finetuning ones."""
+    common = [f"agent={name}", f"root_dir={tmp_path}", *TINY, *FAKE_SR, "num_seed_frames=100"]
     if name != "ddpg":
-        pre = compose_cfg("pretrain", [*PRE, *common])
+        pre = compose_cfg(
+            "pretrain", [f"domain={MAZE}", "num_train_frames=400", "snapshots=[200]", *common]
+        )
         Workspace(pre, pre.run_dir).run()
-        check_pretrain_outputs(Path(pre.run_dir), name)
-    fin = compose_cfg("finetune", [*FIN, *common])
-    Workspace(fin, fin.run_dir).run()
-    check_finetune_outputs(Path(fin.run_dir), name, pretrained=name != "ddpg")
+        run = Path(pre.run_dir)
+        assert run.parent.name == f"{name}{FAKE_TAG}"
+        snap = torch.load(run / "snapshots/snapshot_200.pt", weights_only=True)
+        assert snap["sr"]["enabled"] is True and snap["sr"]["window"] == 60
+        assert snap["state"]["sr"]["memory"]["total"] == 2 * 51  # two finished episodes
+        train = pd.read_csv(run / "train.csv")
+        # Episodes 0 and 2 query with the module, 1 and 3 with the state.
+        assert train["sr/query_episode_frac"].tolist() == [1.0, 1 / 2, 2 / 3, 2 / 4]
+        assert train["sr/memory_size"].tolist() == [51.0, 60.0, 60.0, 60.0]
+        assert "sr/ppo_lr" in train.columns and "sr/query_identity_loss" in train.columns
+    fin = compose_cfg(
+        "finetune",
+        [
+            f"task={TASK}",
+            "num_train_frames=200",
+            "snapshot_ts=200",
+            "eval_every_frames=100",
+            "num_eval_episodes=1",
+            *common,
+        ],
+    )
+    result = Workspace(fin, fin.run_dir).run()
+    run = Path(fin.run_dir)
+    assert run.parent.parent.name == f"{name}{FAKE_TAG}"
+    assert result["sr"] is True and result["sr_mode"] == "query"
+    assert math.isfinite(result["score"]) and result["finetune_frames"] == 200
+    assert result["pretrain_frames"] == (200 if name != "ddpg" else 0)
+    train = pd.read_csv(run / "train.csv")
+    assert train["sr/query_episode_frac"].tolist() == [1.0, 1.0]  # finetuning: every episode
+    # From a snapshot the memory starts with its 102 states (60 searchable); from scratch empty.
+    assert train["sr/memory_size"].tolist() == [60.0 if name != "ddpg" else 51.0, 60.0]
+    assert pd.read_csv(run / "eval.csv")["frame"].tolist() == [0, 100, 200]
 
 
 def test_cli_pretrain_finetune_with_sr_and_snapshot_mismatches(tmp_path):

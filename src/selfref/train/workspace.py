@@ -15,6 +15,7 @@ import json
 import math
 import random
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
@@ -39,7 +40,6 @@ from selfref.errors import (
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig, make_agent, self_reference
 from selfref.sr.memory import archive_size
-from selfref.sr.module import ppo_iterations
 from selfref.train.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_NAME,
@@ -48,7 +48,7 @@ from selfref.train.checkpoint import (
     read_checkpoint,
     snapshot_path,
 )
-from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
+from selfref.train.hooks import Episode, ForgettingProbes, Hook, MethodSkills, SelfReferenceHook
 from selfref.train.logger import Logger, start_wandb
 from selfref.train.video import VIDEO_DIR, VideoRecorder, camera_for, check_save_video
 from selfref.utils import (
@@ -134,8 +134,11 @@ class Counters:
 
 
 class Workspace:
-    def __init__(self, cfg: DictConfig, run_dir: str | Path) -> None:
+    def __init__(self, cfg: DictConfig, run_dir: str | Path, hooks: Sequence[Hook] = ()) -> None:
+        """`hooks`: called after the built-in ones at each of the loop's points
+        (`selfref.train.hooks`)."""
         self.cfg = cfg
+        self.extra_hooks = list(hooks)
         self.run_dir = Path(run_dir)
         self.phase: str = cfg.phase
         if self.phase not in ("pretrain", "finetune"):
@@ -274,14 +277,15 @@ class Workspace:
             seed=cfg.seed,
         )
         self.sr = self_reference(self.agent)
+        self.sr_hook = None
         if self.sr is not None:
-            steps = cfg.num_train_frames // self.action_repeat
-            if self.pretrain:
-                self.sr.set_reward_fn(self._probe_reward)
-                if self.sr.query is not None:  # half of the pretraining episodes query
-                    self.sr.query.num_iterations = ppo_iterations(steps // 2, cfg.sr.ppo.num_steps)
-            else:
-                self.sr.start_finetune(ppo_iterations(steps, cfg.sr.ppo.num_steps))
+            self.sr_hook = SelfReferenceHook(
+                self.sr,
+                self.pretrain,
+                cfg.num_train_frames // self.action_repeat,
+                cfg.sr.ppo.num_steps,
+                self._probe_reward,
+            )
         if self.snapshot is not None:
             try:
                 self.agent.init_from_pretrained(self.snapshot["state"], **self.init)
@@ -291,15 +295,6 @@ class Workspace:
                     f"these agent.* settings (pretrain and finetune with the same ones): "
                     f"{first_line(exc)}"
                 ) from None
-        # Forgetting measures (selfref.train.forgetting): pretraining always tracks the mean
-        # intrinsic return its snapshots carry; finetuning measures against it on request.
-        self.intrinsic: IntrinsicReturn | None = None
-        self.drift: PolicyDrift | None = None
-        self.forgetting_at: dict[str, Any] | None = None  # the episode at forgetting_step
-        if self.agent.method is not None and (self.pretrain or self.forgetting):
-            self.intrinsic = IntrinsicReturn(self._probe_reward, self.device)
-        if self.forgetting:
-            self.drift = PolicyDrift(self.agent.actor)  # the actor as the snapshot left it
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
@@ -316,6 +311,7 @@ class Workspace:
             device=self.device,
             urlb_sampling=self.urlb_sampling,
         )
+        self.hooks = self._make_hooks()
         self.counters = Counters()
         self.saved_snapshots: list[int] = []
         # The libraries leave ~400k long-lived objects; without this, each full collection
@@ -325,6 +321,30 @@ class Workspace:
         self.last_eval: dict[str, Any] | None = None
         self.checkpoint_frame: int | None = None  # of the checkpoint on disk, for the guard
         self.resume_episode: dict[str, Any] | None = None  # a mid-episode checkpoint's episode
+
+    def _make_hooks(self) -> list[Hook]:
+        """What the loop does beyond act, step, store, update (`selfref.train.hooks`)."""
+        seed_steps = self.cfg.num_seed_frames // self.action_repeat
+        method = self.agent.method
+        hooks: list[Hook] = []
+        if method is not None:
+            hooks.append(MethodSkills(method, self.replay, not self.pretrain, seed_steps))
+        if self.sr_hook is not None:
+            hooks.append(self.sr_hook)
+        # Pretraining always tracks the mean intrinsic return its snapshots carry; finetuning
+        # measures against it on request (forgetting=true).
+        self.probes: ForgettingProbes | None = None
+        if method is not None and (self.pretrain or self.forgetting):
+            self.probes = ForgettingProbes(
+                self.agent,
+                self._probe_reward,
+                self.pretrain,
+                self.forgetting,
+                int(self.cfg.get("forgetting_step", 0)),
+                seed_steps,
+            )
+            hooks.append(self.probes)
+        return hooks + self.extra_hooks
 
     @property
     def global_frame(self) -> int:
@@ -341,7 +361,7 @@ class Workspace:
     def save_snapshot(self, frames: int) -> Path:
         path = self.snapshot_dir() / f"snapshot_{frames}.pt"
         self._finite(self._learned_state(), "in the snapshot to be written")
-        mean = self.intrinsic.mean if self.intrinsic is not None else None
+        mean = self.probes.intrinsic.mean if self.probes is not None else None
         if mean is not None and not math.isfinite(mean):
             raise self._non_finite("mean intrinsic return in the snapshot to be written", mean)
         atomic_torch_save(
@@ -380,11 +400,11 @@ class Workspace:
                 "saved_snapshots": list(self.saved_snapshots),
                 "next_eval_frame": self.next_eval_frame,
                 "last_eval": self.last_eval,
-                "forgetting": {
-                    "intrinsic": self.intrinsic.state_dict() if self.intrinsic else None,
-                    "drift": self.drift.state_dict() if self.drift else None,
-                    "at": self.forgetting_at,
-                },
+                "forgetting": (
+                    self.probes.state_dict()
+                    if self.probes is not None
+                    else {"intrinsic": None, "drift": None, "at": None}
+                ),
                 "rng": self._rng_states(),
                 "episode": episode,
             },
@@ -481,12 +501,8 @@ class Workspace:
         self.saved_snapshots = list(ckpt["saved_snapshots"])
         self.next_eval_frame = ckpt["next_eval_frame"]
         self.last_eval = ckpt["last_eval"]
-        probes = ckpt.get("forgetting") or {}
-        if self.intrinsic is not None and probes.get("intrinsic"):
-            self.intrinsic.load_state_dict(probes["intrinsic"])
-        if self.drift is not None and probes.get("drift"):
-            self.drift.load_state_dict(probes["drift"])
-        self.forgetting_at = probes.get("at")
+        if self.probes is not None:
+            self.probes.load_state_dict(ckpt.get("forgetting") or {})
         self.resume_episode = ckpt.get("episode")
         if self.resume_episode is not None:  # before the RNGs: the env's reset draws from one
             self.env.set_state(self.resume_episode["env"])
@@ -526,24 +542,21 @@ class Workspace:
         for episode in range(self.cfg.num_eval_episodes):
             if stoppable and self.stop.signum is not None:
                 raise _EvaluationStopped
-            time_step = self.eval_env.reset()
+            ep = Episode(self.eval_env.reset(), meta)
             recording = video is not None and episode == 0
             if recording:
                 video.start(self.eval_env)  # type: ignore[union-attr]
             total, length = 0.0, 0
-            while not time_step.last():
-                keys = None
-                if self.sr is not None:  # evaluation states are not stored in the memory
-                    keys, _ = self.sr.retrieve(
-                        time_step.observation, meta.get("skill"), explore=False, store=False
-                    )
+            while not ep.time_step.last():
+                for hook in self.hooks:
+                    hook.before_eval_act(ep)
                 action = self.agent.act(
-                    time_step.observation, meta, self.counters.global_step, True, extra_keys=keys
+                    ep.time_step.observation, meta, self.counters.global_step, True, ep.keys
                 )
-                time_step = self.eval_env.step(self._check_action(action))
+                ep.time_step = self.eval_env.step(self._check_action(action))
                 if recording:
                     video.record(self.eval_env)  # type: ignore[union-attr]
-                total += time_step.reward
+                total += ep.time_step.reward
                 length += 1
             if not math.isfinite(total):
                 raise self._non_finite("evaluation return", total)
@@ -630,154 +643,125 @@ class Workspace:
         return result
 
     def _train(self) -> None:
-        cfg, agent, replay, c, sr = self.cfg, self.agent, self.replay, self.counters, self.sr
-        method = agent.method
+        """Act, step, store, update; at each episode's end log, check, snapshot, checkpoint.
+        Skills, SR and the forgetting probes act at the hooks' points (`selfref.train.hooks`)."""
+        cfg, agent, replay, c = self.cfg, self.agent, self.replay, self.counters
         seed_steps = cfg.num_seed_frames // self.action_repeat
-        update_every = cfg.ddpg.update_every_steps
-        batch_size = cfg.ddpg.batch_size
-        checkpoint_every = cfg.checkpoint_every_frames
-        last_checkpoint = self.global_frame
-        pending_snapshots = sorted(s for s in cfg.snapshots if s not in self.saved_snapshots)
-        evaluating = not self.pretrain and cfg.eval_every_frames > 0
-        start_time = time.perf_counter()
+        update_every, batch_size = cfg.ddpg.update_every_steps, cfg.ddpg.batch_size
         clock = time.perf_counter
-
-        if method is not None and not self.pretrain:
-            method.start_finetune(seed_steps)
-        if self.resume_episode is not None:  # a stop signal's checkpoint, taken mid-episode
-            time_step, meta, episode_reward, episode_step = self._resumed_episode()
-        else:
-            time_step = self.env.reset()
-            meta = method.init_meta() if method is not None else {}
-            episode_reward, episode_step = 0.0, 0
-            if sr is not None:
-                sr.begin_episode()
-        keys: dict[str, np.ndarray] = {}  # the SR key ids retrieved for the current state
+        self._start_time = clock()
+        for hook in self.hooks:
+            hook.start(c.global_step)
+        ep = self._resumed_episode() if self.resume_episode is not None else self._new_episode()
         while self.global_frame < cfg.num_train_frames:
-            if evaluating and self.global_frame >= self.next_eval_frame and episode_step == 0:
-                rng = self._rng_states()
-                try:
-                    # The last evaluation: no episode starts at or past the next one's frame
-                    # before the end, and `_finish` will not find one overdue.
-                    self.evaluate(
-                        final=self.global_frame + cfg.eval_every_frames > cfg.num_train_frames,
-                        stoppable=True,
-                    )
-                except _EvaluationStopped:  # redone on resume, from the same generators
-                    self._set_rng_states(rng)
-                    self._stop_now(time_step, meta, episode_reward, episode_step)
-                self.next_eval_frame = self.global_frame + cfg.eval_every_frames
-            if method is not None:
-                meta = method.update_meta(meta, c.global_step, time_step)
+            if ep.steps == 0:
+                self._evaluate_if_due(ep)
             t0 = clock()
-            if sr is not None:
-                ids, sr_metrics = sr.retrieve(time_step.observation, meta.get("skill"))
-                keys = sr.transition_extras(ids)
-                self.logger.add_metrics(sr_metrics)
-            action = agent.act(
-                time_step.observation, meta, c.global_step, False, extra_keys=keys.get("sr_keys")
+            self._at("before_act", ep, c.global_step)
+            obs = ep.time_step.observation
+            action = self._check_action(
+                agent.act(obs, ep.meta, c.global_step, False, extra_keys=ep.keys)
             )
             t1 = clock()
-            if self.drift is not None and agent.policy_acts(c.global_step):
-                self._measure_drift(time_step.observation, meta, keys.get("sr_keys"))
-            next_step = self.env.step(self._check_action(action))
+            next_step = self.env.step(action)
             t2 = clock()
             if not math.isfinite(next_step.reward):
                 raise self._non_finite("task reward", next_step.reward)
-            replay.add(
-                time_step.observation, action, next_step.reward, next_step.discount, **meta, **keys
-            )
-            if sr is not None:
-                self.logger.add_metrics(
-                    self._check_metrics(  # the query module's PPO losses, when it updates
-                        sr.record(
-                            time_step.observation,
-                            action,
-                            next_step.observation,
-                            next_step.reward,
-                            next_step.last(),
-                        )
-                    )
-                )
-            if self.intrinsic is not None:
-                self.intrinsic.add(
-                    time_step.observation, action, next_step.observation, meta.get("skill")
-                )
-            episode_reward += next_step.reward
-            episode_step += 1
+            replay.add(obs, action, next_step.reward, next_step.discount, **ep.meta, **ep.extras)
             c.global_step += 1
-            time_step = next_step
-            if method is not None and not self.pretrain:
-                method.finetune_step(replay, c.global_step)
+            self._at("after_step", ep, action, next_step, c.global_step)
+            ep.advance(next_step)
             # Where the time goes (ms per call), logged with each episode: the benchmark's floor.
             timings = {"time/act_ms": (t1 - t0) * 1e3, "time/env_step_ms": (t2 - t1) * 1e3}
-
             if c.global_step >= seed_steps and c.global_step % update_every == 0:
                 t3 = clock()
                 batch = replay.sample(batch_size)
                 t4 = clock()
-                metrics = self._check_metrics(agent.update(batch, c.global_step, self.pretrain))
-                self.logger.add_metrics(metrics)
+                metrics = agent.update(batch, c.global_step, self.pretrain)
+                self.logger.add_metrics(self._check_metrics(metrics))
                 timings["time/sample_ms"] = (t4 - t3) * 1e3
                 timings["time/update_ms"] = (clock() - t4) * 1e3
             self.logger.add_metrics(timings)
-
-            if time_step.last():
-                if sr is not None:  # the final state's references (for n-step targets)
-                    ids, _ = sr.retrieve(time_step.observation, meta.get("skill"), record=False)
-                    keys = sr.transition_extras(ids)
-                    self.logger.add_metrics(self._check_metrics(sr.end_episode()))
-                replay.end_episode(time_step.observation, **meta, **keys)
-                if method is not None:
-                    method.observe_episode(meta, episode_reward)
-                self._end_episode_probes(c.global_step > seed_steps)
-                c.global_episode += 1
-                frame = self.global_frame
-                row = self.logger.log(
-                    "train",
-                    frame,
-                    {
-                        "step": c.global_step,
-                        "episode": c.global_episode,
-                        "episode_reward": episode_reward,
-                        "episode_length": episode_step * self.action_repeat,
-                        "buffer_size": len(replay),
-                        "fps": self.logger.fps(frame),
-                        "total_time": time.perf_counter() - start_time,
-                    },
-                )
-                self.logger.console("train", frame, row)
-                self._finite(self._learned_state(), "among the weights and optimiser moments")
-                while pending_snapshots and frame >= pending_snapshots[0]:
-                    path = self.save_snapshot(pending_snapshots.pop(0))
-                    print(f"{self.tag} saved snapshot {path}", flush=True)
-                if checkpoint_every > 0 and frame - last_checkpoint >= checkpoint_every:
-                    self.save_checkpoint()
-                    last_checkpoint = frame
-                time_step = self.env.reset()
-                meta = method.init_meta() if method is not None else {}
-                episode_reward, episode_step = 0.0, 0
-                if sr is not None:
-                    sr.begin_episode()
+            if ep.time_step.last():
+                self._end_episode(ep)
+                ep = self._new_episode()
             if self.stop.signum is not None:
-                self._stop_now(time_step, meta, episode_reward, episode_step)
+                self._stop_now(ep)
+
+    def _at(self, point: str, *args: Any) -> None:
+        """Call every hook at `point`; check and log what they measured."""
+        for hook in self.hooks:
+            metrics = getattr(hook, point)(*args)
+            if metrics:
+                self.logger.add_metrics(self._check_metrics(metrics))
+
+    def _new_episode(self) -> Episode:
+        ep = Episode(self.env.reset())
+        for hook in self.hooks:
+            hook.episode_start(ep)
+        return ep
+
+    def _evaluate_if_due(self, ep: Episode) -> None:
+        """Finetuning evaluates every `eval_every_frames`, between episodes."""
+        if self.pretrain or self.cfg.eval_every_frames <= 0:
+            return
+        every = self.cfg.eval_every_frames
+        if self.global_frame < self.next_eval_frame:
+            return
+        rng = self._rng_states()
+        try:
+            # The last evaluation: no episode starts at or past the next one's frame before the
+            # end, and `_finish` will not find one overdue.
+            last = self.global_frame + every > self.cfg.num_train_frames
+            self.evaluate(final=last, stoppable=True)
+        except _EvaluationStopped:  # redone on resume, from the same generators
+            self._set_rng_states(rng)
+            self._stop_now(ep)
+        self.next_eval_frame = self.global_frame + every
+
+    def _end_episode(self, ep: Episode) -> None:
+        """Store the final state, then log the episode, check the weights, and write the
+        snapshots and checkpoint that are due."""
+        c = self.counters
+        self._at("final_state", ep)
+        self.replay.end_episode(ep.time_step.observation, **ep.meta, **ep.extras)
+        self._at("episode_end", ep, c.global_step)
+        c.global_episode += 1
+        frame = self.global_frame
+        row = self.logger.log(
+            "train",
+            frame,
+            {
+                "step": c.global_step,
+                "episode": c.global_episode,
+                "episode_reward": ep.reward,
+                "episode_length": ep.steps * self.action_repeat,
+                "buffer_size": len(self.replay),
+                "fps": self.logger.fps(frame),
+                "total_time": time.perf_counter() - self._start_time,
+            },
+        )
+        self.logger.console("train", frame, row)
+        self._finite(self._learned_state(), "among the weights and optimiser moments")
+        for due in sorted(self.cfg.snapshots):
+            if frame >= due and due not in self.saved_snapshots:
+                path = self.save_snapshot(due)
+                print(f"{self.tag} saved snapshot {path}", flush=True)
+        every = self.cfg.checkpoint_every_frames
+        if every > 0 and frame - (self.checkpoint_frame or 0) >= every:
+            self.save_checkpoint()
 
     # ------------------------------------------------------------------- stopping on a signal
-    def _stop_now(
-        self,
-        time_step: TimeStep,
-        meta: dict[str, np.ndarray],
-        episode_reward: float,
-        episode_step: int,
-    ) -> NoReturn:
+    def _stop_now(self, ep: Episode) -> NoReturn:
         """Checkpoint the episode in progress, then stop: the step that was running when the
         signal came has finished, so the run resumes exactly where it was."""
+        time_step = ep.time_step
         self.save_checkpoint(
             episode={
                 "time_step": time_step._asdict() | {"step_type": int(time_step.step_type)},
-                "meta": dict(meta),
-                "reward": episode_reward,
-                "steps": episode_step,
+                "meta": dict(ep.meta),
+                "reward": ep.reward,
+                "steps": ep.steps,
                 "env": self.env.get_state(),
                 "meters": {k: list(v) for k, v in self.logger.meters.items()},
             }
@@ -789,7 +773,7 @@ class Workspace:
             int(self.stop.signum),  # type: ignore[arg-type]
         )
 
-    def _resumed_episode(self) -> tuple[TimeStep, dict[str, np.ndarray], float, int]:
+    def _resumed_episode(self) -> Episode:
         """The loop's state from a mid-episode checkpoint (the env's was set when loading)."""
         episode, self.resume_episode = self.resume_episode, None
         assert episode is not None
@@ -802,23 +786,9 @@ class Workspace:
         )
         for key, (total, count) in episode["meters"].items():
             self.logger.meters[key] = [total, count]
-        return time_step, dict(episode["meta"]), float(episode["reward"]), int(episode["steps"])
-
-    def _measure_drift(
-        self, obs: np.ndarray, meta: dict[str, np.ndarray], sr_keys: np.ndarray | None
-    ) -> None:
-        """KL of this step's policy from the pretrained one. It runs on a forked RNG: measuring
-        must not change the run (the `noise` ablation draws its reference vector anew)."""
-        assert self.drift is not None
-        agent = self.agent
-        with self._forked_rng():
-            obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
-            refs = None
-            if self.sr is not None:
-                ids = None if sr_keys is None else torch.as_tensor(sr_keys)[None]
-                refs = self.sr.references(ids, 1)
-            std = agent.stddev(self.counters.global_step)
-            self.drift.step(agent.actor, obs_t, agent._skill_tensor(meta), refs, std)
+        return Episode(
+            time_step, dict(episode["meta"]), float(episode["reward"]), int(episode["steps"])
+        )
 
     def _probe_reward(self, batch: Batch) -> torch.Tensor:
         """The method's reward for transitions outside a replay batch (the query module's
@@ -837,46 +807,6 @@ class Workspace:
             except RuntimeError:  # no sampleable transition yet (urlb_sampling, first episode)
                 reference = None
         return method.compute_reward(batch, reference)
-
-    def _forked_rng(self) -> Any:
-        """Random draws inside leave the run's streams as they were (measuring is invisible)."""
-        devices = [self.device.index or 0] if self.device.type == "cuda" else []
-        return torch.random.fork_rng(devices=devices)
-
-    def _end_episode_probes(self, after_seed_frames: bool) -> None:
-        metrics: dict[str, float] = {}
-        if self.intrinsic is not None:
-            with self._forked_rng():
-                value = self.intrinsic.end_episode(count=self.pretrain and after_seed_frames)
-            if value is not None:
-                metrics["train/intr_return"] = value
-                step = self.counters.global_step
-                due = self.forgetting and step >= self.cfg.forgetting_step
-                if due and self.forgetting_at is None:
-                    self.forgetting_at = {"step": step, "intr_return": value}
-        if self.drift is not None:
-            kl = self.drift.end_episode()
-            if kl is not None:
-                metrics["forget/kl"] = kl
-        self.logger.add_metrics(self._check_metrics(metrics))
-
-    def _forgetting_result(self) -> dict[str, Any]:
-        """The paper's policy-change pair: mean KL over finetuning, and the intrinsic return of
-        the episode at `forgetting_step` over the snapshot's mean pretraining one."""
-        assert self.drift is not None and self.snapshot is not None
-        pretrain_mean = self.snapshot.get("intrinsic_return")
-        at = self.forgetting_at or {}
-        value = at.get("intr_return")
-        return {
-            "kl_mean": self.drift.mean,
-            "kl_steps": self.drift.steps,  # the steps where the policy acted
-            "intr_return_step": at.get("step"),
-            "intr_return": value,
-            "pretrain_intr_return": pretrain_mean,
-            "intr_return_norm": (
-                value / pretrain_mean if value is not None and pretrain_mean else None
-            ),
-        }
 
     def _finish(self) -> dict[str, Any]:
         frame = self.global_frame
@@ -918,7 +848,8 @@ class Workspace:
             "snapshot": str(self.snapshot_file) if self.snapshot_file else None,
         }
         if self.forgetting:
-            result["forgetting"] = self._forgetting_result()
+            assert self.probes is not None and self.snapshot is not None
+            result["forgetting"] = self.probes.result(self.snapshot.get("intrinsic_return"))
         atomic_write_text(self.done_file, json.dumps(result, indent=2) + "\n")
         print(
             f"{self.tag} done: score {result['score']:.1f}, result in {self.done_file}", flush=True
