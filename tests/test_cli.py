@@ -176,6 +176,7 @@ def test_multirun_sweeps_into_per_run_directories(tmp_path):
         assert (tmp_path / f"finetune/{TASK}/ddpg/pt0/seed{seed}/result.json").is_file()
 
 
+@pytest.mark.slow
 def test_demo_pretrains_and_finetunes_apt_with_and_without_sr_then_reports(tmp_path, capsys):
     from selfref.demo import run_demo
 

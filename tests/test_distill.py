@@ -21,6 +21,9 @@ from selfref.agents.ddpg import Actor
 from selfref.replay import ReplayBuffer
 from selfref.train.workspace import Workspace
 
+#: One worker runs this file, so its module-scoped fixture is built once.
+pytestmark = pytest.mark.xdist_group("distill")
+
 TASK = "point_mass_maze_reach_top_left"
 SR = ["sr=on", *TINY_SR]  # two 500-step episodes at action_repeat=2
 FIN = [
@@ -295,6 +298,7 @@ def test_existing_result_is_not_overwritten_without_force(copy, capsys):
 
 
 # ---------------------------------------------------------------------------- with skills
+@pytest.mark.slow
 def test_skill_method_distils_with_its_skill(tmp_path):
     """DIAYN + SR: the skill is a student input, and targets use the stored skill."""
     root = tmp_path

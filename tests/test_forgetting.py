@@ -18,6 +18,9 @@ from selfref.errors import ConfigError
 from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
 from selfref.train.workspace import Workspace
 
+#: One worker runs this file, so its module-scoped fixture is built once.
+pytestmark = pytest.mark.xdist_group("forgetting")
+
 MAZE = "point_mass_maze"
 TASK = "point_mass_maze_reach_top_left"
 EPISODE = ["action_repeat=2"]  # 500-step episodes

@@ -338,6 +338,7 @@ def test_configs_compose_from_several_threads_at_once() -> None:
 # --------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow
 def test_tiny_real_run_and_reuse(
     tmp_path: Path, capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

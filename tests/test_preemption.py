@@ -14,12 +14,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 from conftest import TINY, TINY_SR, compose_cfg
+from fake_env import FakeEnv
 
 from selfref.envs.wrapper import Env
 from selfref.errors import Preempted
@@ -30,13 +32,15 @@ MAZE = "point_mass_maze"
 TASK = "point_mass_maze_reach_top_left"
 
 
-def _signal_at(monkeypatch, ws: Workspace, signum: int, step: int, env: str = "env") -> None:
+def _signal_at(
+    monkeypatch, ws: Workspace, signum: int, step: int, env: str = "env", cls: type = Env
+) -> Any:
     """Send `signum` to this process during the `step`-th step (counted from 1) of `ws.env`
-    (or `ws.eval_env`), as a scheduler would while that step runs."""
+    (or `ws.eval_env`), as a scheduler would while that step runs; `cls`: the env's class."""
     calls = 0
-    original = Env.step
+    original = cls.step
 
-    def step_and_signal(self: Env, action: np.ndarray):
+    def step_and_signal(self, action: np.ndarray):
         nonlocal calls
         if self is getattr(ws, env, None):
             calls += 1
@@ -44,20 +48,22 @@ def _signal_at(monkeypatch, ws: Workspace, signum: int, step: int, env: str = "e
                 os.kill(os.getpid(), signum)
         return original(self, action)
 
-    monkeypatch.setattr(Env, "step", step_and_signal)
+    monkeypatch.setattr(cls, "step", step_and_signal)
+    return original
 
 
 def _run(config: str, root: Path, overrides: list[str], signum: int | None = None,
-         step: int = 0, env: str = "env", monkeypatch=None) -> Workspace:  # fmt: skip
+         step: int = 0, env: str = "env", monkeypatch=None,
+         cls: type = Env) -> Workspace:  # fmt: skip
     cfg = compose_cfg(config, [f"root_dir={root}", *overrides])
     ws = Workspace(cfg, cfg.run_dir)
     if signum is None:
         ws.run()
         return ws
-    _signal_at(monkeypatch, ws, signum, step, env)
+    original = _signal_at(monkeypatch, ws, signum, step, env, cls)
     with pytest.raises(Preempted) as info:
         ws.run()
-    monkeypatch.undo()
+    monkeypatch.setattr(cls, "step", original)  # the fake_env fixture's patch stays
     assert info.value.exit_code == 128 + signum
     message = str(info.value)
     assert f"stopped by {signal.Signals(signum).name}" in message, message
@@ -80,25 +86,30 @@ PRE = ["agent=rnd", f"domain={MAZE}", "num_train_frames=3000", "snapshots=[3000]
        "agent.rep_dim=16", *TINY]  # fmt: skip
 
 
-def test_sigterm_mid_episode_resumes_to_the_uninterrupted_snapshot(tmp_path, monkeypatch):
-    ref = _run("pretrain", tmp_path / "ref", PRE)
-    # Step 1500 of 1000-step episodes: halfway through the second, after the seed frames.
-    stopped = _run("pretrain", tmp_path / "cut", PRE, signal.SIGTERM, 1500, monkeypatch=monkeypatch)
+def test_sigterm_mid_episode_resumes_to_the_uninterrupted_snapshot(tmp_path, monkeypatch, fake_env):
+    """On the fake environment (100-step episodes). That the real one's mid-episode state
+    continues exactly is test_envs.py's check; the last test here stops a real process."""
+    pre = [*PRE, "num_train_frames=600", "snapshots=[600]", "num_seed_frames=200"]
+    ref = _run("pretrain", tmp_path / "ref", pre)
+    # Step 450: halfway through the fifth episode, after the seed frames.
+    stopped = _run("pretrain", tmp_path / "cut", pre, signal.SIGTERM, 450, monkeypatch=monkeypatch,
+                   cls=FakeEnv)  # fmt: skip
     ckpt = verified_torch_load(stopped.run_dir / "checkpoint.pt", "", weights_only=False)
-    assert ckpt["counters"]["global_step"] == 1500 and ckpt["episode"]["steps"] == 500
-    resumed = _run("pretrain", tmp_path / "cut", PRE)
-    snap = "snapshots/snapshot_3000.pt"
+    assert ckpt["counters"]["global_step"] == 450 and ckpt["episode"]["steps"] == 50
+    resumed = _run("pretrain", tmp_path / "cut", pre)
+    snap = "snapshots/snapshot_600.pt"
     a = torch.load(ref.run_dir / snap, weights_only=True)
     b = torch.load(resumed.run_dir / snap, weights_only=True)
     _assert_same_tensors(a["state"], b["state"])
     assert a["intrinsic_return"] == b["intrinsic_return"]
     train_a = pd.read_csv(ref.run_dir / "train.csv")
     train_b = pd.read_csv(resumed.run_dir / "train.csv")
-    assert train_b["frame"].tolist() == [1000, 2000, 3000]
+    assert train_b["frame"].tolist() == [100, 200, 300, 400, 500, 600]
     cols = ["episode_reward", "train/intr_return", "train/critic_loss", "train/actor_loss"]
     pd.testing.assert_frame_equal(train_a[cols], train_b[cols])
 
 
+@pytest.mark.slow
 def test_sigusr2_mid_episode_with_self_reference(tmp_path, monkeypatch):
     """Self-Reference's episode in progress (its states, the query rollout) travels too."""
     overrides = [*PRE, "sr=on", *TINY_SR]  # 500-step episodes, 128-step PPO rollouts
@@ -111,25 +122,29 @@ def test_sigusr2_mid_episode_with_self_reference(tmp_path, monkeypatch):
     _assert_same_tensors(a["state"], b["state"])
 
 
-def test_sigint_during_an_evaluation_redoes_it_and_ends_with_the_same_result(tmp_path, monkeypatch):
-    """Finetuning with the forgetting probes; SIGINT arrives in the evaluation at frame 1000:
+def test_sigint_during_an_evaluation_redoes_it_and_ends_with_the_same_result(
+    tmp_path, monkeypatch, fake_env
+):
+    """Finetuning with the forgetting probes; SIGINT arrives in the evaluation at frame 200:
     it is rolled back and redone on resume, and everything the run reports is unchanged."""
-    pre = ["agent=diayn", f"domain={MAZE}", "num_train_frames=1000", "snapshots=[1000]", *TINY]
-    fin = ["agent=diayn", f"task={TASK}", "num_train_frames=2000", "snapshot_ts=1000",
-           "eval_every_frames=1000", "num_eval_episodes=2", "forgetting=true",
-           "forgetting_step=500", "keep_checkpoint=true", *TINY]  # fmt: skip
+    tiny = [*TINY, "num_seed_frames=100"]
+    pre = ["agent=diayn", f"domain={MAZE}", "num_train_frames=300", "snapshots=[300]", *tiny]
+    fin = ["agent=diayn", f"task={TASK}", "num_train_frames=400", "snapshot_ts=300",
+           "eval_every_frames=200", "num_eval_episodes=2", "forgetting=true",
+           "forgetting_step=100", "keep_checkpoint=true", *tiny]  # fmt: skip
     for root in ("ref", "cut"):
         _run("pretrain", tmp_path / root, pre)
     ref = _run("finetune", tmp_path / "ref", fin)
-    # Evaluations of two 1000-step episodes at frames 0 and 1000: signal in the first episode
+    # Evaluations of two 100-step episodes at frames 0 and 200: signal in the first episode
     # of the second; the evaluation stops before its next episode.
-    _run("finetune", tmp_path / "cut", fin, signal.SIGINT, 2000 + 300, "eval_env", monkeypatch)
+    _run("finetune", tmp_path / "cut", fin, signal.SIGINT, 200 + 30, "eval_env", monkeypatch,
+         FakeEnv)  # fmt: skip
     ckpt = verified_torch_load(
         Path(ref.run_dir.as_posix().replace("/ref/", "/cut/")) / "checkpoint.pt",
         "",
         weights_only=False,
     )
-    assert ckpt["counters"]["global_step"] == 1000 and ckpt["next_eval_frame"] == 1000
+    assert ckpt["counters"]["global_step"] == 200 and ckpt["next_eval_frame"] == 200
     resumed = _run("finetune", tmp_path / "cut", fin)
     a = json.loads((ref.run_dir / "result.json").read_text())
     b = json.loads((resumed.run_dir / "result.json").read_text())
@@ -137,7 +152,7 @@ def test_sigint_during_an_evaluation_redoes_it_and_ends_with_the_same_result(tmp
         a.pop(key), b.pop(key)
     assert a == b  # score, evaluation returns, KL and intrinsic return
     eval_b = pd.read_csv(resumed.run_dir / "eval.csv")
-    assert eval_b["frame"].tolist() == [0, 1000, 2000]
+    assert eval_b["frame"].tolist() == [0, 200, 400]
     ca = verified_torch_load(ref.run_dir / "checkpoint.pt", "", weights_only=False)
     cb = verified_torch_load(resumed.run_dir / "checkpoint.pt", "", weights_only=False)
     _assert_same_tensors(ca["agent"]["actor"], cb["agent"]["actor"])
@@ -145,8 +160,8 @@ def test_sigint_during_an_evaluation_redoes_it_and_ends_with_the_same_result(tmp
 
 
 def test_a_real_process_stops_with_one_line_and_resumes(tmp_path):
-    args = [sys.executable, "-m", "selfref", *("pretrain", *PRE), "num_train_frames=6000",
-            "snapshots=[6000]", f"root_dir={tmp_path}"]  # fmt: skip
+    args = [sys.executable, "-m", "selfref", *("pretrain", *PRE), "num_train_frames=3000",
+            "snapshots=[3000]", f"root_dir={tmp_path}"]  # fmt: skip
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env)  # fmt: skip

@@ -19,6 +19,9 @@ from rliable import metrics
 from selfref import report
 from selfref.report import build_report, main, normalised
 
+#: One worker runs this file, so its module-scoped fixture is built once.
+pytestmark = pytest.mark.xdist_group("report")
+
 REPS = 200
 SEED = 7
 

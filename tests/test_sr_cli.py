@@ -129,7 +129,9 @@ def test_pretrain_then_finetune_with_sr(name, tmp_path, fake_env):
     assert pd.read_csv(run / "eval.csv")["frame"].tolist() == [0, 100, 200]
 
 
-def test_cli_pretrain_finetune_with_sr_and_snapshot_mismatches(tmp_path):
+@pytest.mark.slow
+def test_cli_pretrain_then_finetune_with_sr(tmp_path):
+    """rnd with SR through the real CLI and environment."""
     root = f"root_dir={tmp_path}"
     out = run_cli("pretrain", "agent=rnd", *PRE, root, *TINY, *SR)
     assert out.returncode == 0, out.stderr
@@ -143,37 +145,42 @@ def test_cli_pretrain_finetune_with_sr_and_snapshot_mismatches(tmp_path):
     sr_snap = snapshot_path(tmp_path / "pretrain", MAZE, f"rnd{TAG}", 0, 1000)
     assert result["snapshot"] == str(sr_snap)
 
+
+def test_snapshot_mismatches_are_refused(tmp_path, fake_env):
+    """Snapshots pretrained in-process on the fake environment (point_mass_maze's shapes), with
+    and without SR; the refusals come before any environment is built."""
+    fake = ["num_seed_frames=100", "num_train_frames=200", "snapshots=[200]", "agent.rep_dim=16"]
+    fin = [*FIN, "snapshot_ts=200"]
+    root = f"root_dir={tmp_path}"
+    pre = compose_cfg("pretrain", ["agent=rnd", f"domain={MAZE}", root, *TINY, *FAKE_SR, *fake])
+    Workspace(pre, pre.run_dir).run()
+    sr_snap = snapshot_path(tmp_path / "pretrain", MAZE, f"rnd{FAKE_TAG}", 0, 200)
+    assert sr_snap.is_file()
+
     # Finetune-only settings name the finetuning run but start from the same snapshot.
     for override in (
         "sr.freeze_critic_aggregator=false",
         "sr.requery=true",
         "sr.reuse_critic_reference=true",
     ):
-        cfg = compose_cfg("finetune", ["agent=rnd", *FIN, root, *TINY, *SR, override])
+        cfg = compose_cfg("finetune", ["agent=rnd", *fin, root, *TINY, *FAKE_SR, override])
         ws = Workspace(cfg, cfg.run_dir)
         assert ws.snapshot_file == sr_snap, override
-        assert ws.run_name != f"rnd{TAG}" and Path(cfg.run_dir).parent.parent.name == ws.run_name
+        assert ws.run_name != f"rnd{FAKE_TAG}"
+        assert Path(cfg.run_dir).parent.parent.name == ws.run_name
 
-    # An sr=off snapshot (a real one, pretrained in-process) cannot start an sr=on finetune.
+    # An sr=off snapshot cannot start an sr=on finetune: one line from the real CLI.
     off_root = tmp_path / "off"
     pre = compose_cfg(
         "pretrain",
-        [
-            "agent=rnd",
-            f"domain={MAZE}",
-            "num_train_frames=1000",
-            "snapshots=[1000]",
-            f"root_dir={off_root}",
-            "action_repeat=2",
-            *TINY,
-        ],
+        ["agent=rnd", f"domain={MAZE}", f"root_dir={off_root}", "action_repeat=2", *TINY, *fake],
     )
     Workspace(pre, pre.run_dir).run()
-    off_snap = snapshot_path(off_root / "pretrain", MAZE, "rnd", 0, 1000)
+    off_snap = snapshot_path(off_root / "pretrain", MAZE, "rnd", 0, 200)
     assert off_snap.is_file()
     bad_root = tmp_path / "bad"
     out = run_cli(
-        "finetune", "agent=rnd", *FIN, f"snapshot={off_snap}", f"root_dir={bad_root}", *TINY, *SR
+        "finetune", "agent=rnd", *fin, f"snapshot={off_snap}", f"root_dir={bad_root}", *TINY, *SR
     )
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
@@ -183,14 +190,16 @@ def test_cli_pretrain_finetune_with_sr_and_snapshot_mismatches(tmp_path):
 
     # The other way round, and SR architecture keys that differ (checked before building).
     def finetune_cfg(*extra: str):
-        return compose_cfg("finetune", ["agent=rnd", *FIN, f"root_dir={bad_root}", *TINY, *extra])
+        return compose_cfg("finetune", ["agent=rnd", *fin, f"root_dir={bad_root}", *TINY, *extra])
 
-    off = [o for o in SR if o != "sr=on"]
+    off = [o for o in FAKE_SR if o != "sr=on"]
     with pytest.raises(ConfigError, match=r"pretrained with sr=on; finetune with sr=on"):
         Workspace(finetune_cfg(f"snapshot={sr_snap}", *off), bad_root / "x")
     for key, saved, asked in (("k", 10, 5), ("D", 5, 3), ("mode", "query", "nn")):
         with pytest.raises(ConfigError, match=rf"sr\.{key}={saved}, not sr\.{key}={asked}"):
-            Workspace(finetune_cfg(f"snapshot={sr_snap}", *SR, f"sr.{key}={asked}"), bad_root / "x")
+            Workspace(
+                finetune_cfg(f"snapshot={sr_snap}", *FAKE_SR, f"sr.{key}={asked}"), bad_root / "x"
+            )
     assert not (bad_root / "x").exists()
 
 

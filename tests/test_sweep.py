@@ -117,6 +117,7 @@ def test_the_grids_are_the_documented_ones():
         assert [s.name for s in stages] == list(SIZES[grid])  # pretraining stages first
 
 
+@pytest.mark.xdist_group("grids")  # one worker dry-runs them (~30 s)
 @pytest.mark.parametrize("grid", sorted(SIZES))
 def test_dry_run_counts_equal_the_grid_sizes(grid, grids):
     text, plan = grids[grid]
@@ -127,6 +128,7 @@ def test_dry_run_counts_equal_the_grid_sizes(grid, grids):
     assert len({r.key for r in plan.runs}) == sum(SIZES[grid].values())  # no two share a dir
 
 
+@pytest.mark.xdist_group("grids")  # one worker dry-runs them (~30 s)
 def test_main_grid_runs_and_snapshots_are_the_papers(grids, root):
     _, plan = grids["main"]
     pretrain = {rel(r, root): r for r in plan.runs if r.phase == "pretrain"}
@@ -154,6 +156,7 @@ def test_main_grid_runs_and_snapshots_are_the_papers(grids, root):
         assert all(p.parent.parent == root / path for p in run.produces)
 
 
+@pytest.mark.xdist_group("grids")  # one worker dry-runs them (~30 s)
 def test_ablation_runs_are_filed_by_their_setting(grids, root):
     def names(grid: str, stage: str) -> set[str]:
         return {rel(r, root).parts[2] for r in grids[grid][1].runs if r.stage == stage}
@@ -202,6 +205,7 @@ def test_ablation_runs_are_filed_by_their_setting(grids, root):
     )
 
 
+@pytest.mark.xdist_group("grids")  # one worker dry-runs them (~30 s)
 def test_ablations_reuse_the_main_grids_runs(grids):
     main = {r.key: r for r in grids["main"][1].runs if r.phase == "pretrain"}
     shared = {grid: [r for r in grids[grid][1].runs if r.key in main] for grid in SIZES}
@@ -228,6 +232,7 @@ def test_ablations_reuse_the_main_grids_runs(grids):
             assert a == b
 
 
+@pytest.mark.xdist_group("grids")  # one worker dry-runs them (~30 s)
 def test_run_dirs_are_where_hydra_puts_them(grids):
     """The driver composes each combination of config groups once; a fresh Hydra compose of a
     run's command gives the same directory, and so does the multirun's sweep dir/subdir."""
@@ -560,6 +565,7 @@ def test_slurm_finetune_arrays_wait_on_the_job_writing_their_snapshot(tmp_path, 
     )
 
 
+@pytest.mark.slow
 def test_a_slurm_jobs_checkpoint_lets_the_run_checkpoint_then_requeues_it(tmp_path):
     """What submitit calls on SIGUSR2 before a time limit: the run is told to stop, writes its
     checkpoint and exits; the requeued command resumes it to the end."""

@@ -46,6 +46,7 @@ def test_rendering_cannot_be_switched_on_after_dm_control_loaded_without_it() ->
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="off-screen OpenGL as on the CI machines")
+@pytest.mark.slow
 def test_a_cpu_run_writes_a_decodable_video_of_its_final_evaluation(tmp_path) -> None:
     """A fresh process (dm_control reads MUJOCO_GL once): a short finetune on the maze whose only
     evaluation is its final one, with W&B offline. At action_repeat 4 an episode is 250 steps:

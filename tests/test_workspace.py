@@ -104,6 +104,7 @@ def test_ddpg_from_scratch_needs_no_snapshot(tmp_path, tiny):
     assert ws.run_dir == tmp_path / "finetune" / TASK / "ddpg" / "pt0" / "seed0"
 
 
+@pytest.mark.slow  # the loop's determinism: test_loop.py (fake env), every env's: test_envs.py
 def test_seeded_runs_are_identical(tmp_path, tiny):
     a = pretrain(tmp_path / "a", tiny)
     b = pretrain(tmp_path / "b", tiny)
@@ -354,6 +355,7 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "selfref", *args]
 
 
+@pytest.mark.slow
 def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path, tiny):
     """Kill -9 a pretraining run after its first checkpoint; the same command resumes it, and
     the final snapshot equals that of a run that was never interrupted."""
