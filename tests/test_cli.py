@@ -47,16 +47,19 @@ def test_bad_values_give_one_line_errors(args, bad, choices, capsys, tmp_path):
         (["finetune", "agent=ddpg", "ddpg.lr=fast"], "ddpg.lr='fast'", "(0, inf)"),
         (["finetune", "agent=ddpg", "ddpg.critic_target_tau=2"], "tau=2", "(0, 1]"),
         (["finetune", "agent=ddpg", "save_video=maybe"], "save_video='maybe'", "false, true"),
-        (["finetune", "agent=ddpg", "use_wandb=1"], "use_wandb=1", "true, false"),
+        (["finetune", "agent=ddpg", "use_wandb=maybe"], "use_wandb='maybe'", "true, false"),
+        (["pretrain", "snapshots=[0]"], "snapshots=[0]", "frame counts >= 1"),
+        (["pretrain", "matmul_precision=low"], "'low'", "highest, high, medium"),
+        (["pretrain", "device=tpu"], "device='tpu'", "auto, cpu, cuda"),
+        (["pretrain", "replay.capacity=big"], "replay.capacity='big'", "integers >= 1"),
     ],
 )
-def test_bad_types_and_ranges_give_one_line_errors(args, bad, choices, tmp_path):
-    """Refused inside the run (Hydra has made its directory, named after the seed, by then):
-    one line, exit 2, and the directory removed again. A fresh process each: Hydra's job
-    logging set up in this one would outlive the capture it wrote to."""
-    out = run_cli(*args, f"root_dir={tmp_path / 'runs'}")
-    assert out.returncode == 2
-    err = out.stderr.strip()
+def test_bad_types_and_ranges_give_one_line_errors(args, bad, choices, capsys, tmp_path):
+    """Refused when the config is composed (selfref.schema), before Hydra makes anything."""
+    with pytest.raises(SystemExit) as exc:
+        main([*args, f"root_dir={tmp_path / 'runs'}"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert err.startswith("selfref: error:") and bad in err and choices in err
     assert not any(tmp_path.iterdir())  # nothing written, not even the new root_dir

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from conftest import TINY
 
-from selfref import envs
+from selfref import envs, schema
 from selfref.errors import ConfigError
 from selfref.train import logger as logger_module
 from selfref.train import video as video_module
@@ -23,8 +23,8 @@ MAZE = "point_mass_maze_reach_top_left"
 @pytest.mark.parametrize("value", ["maybe", 1, "True", None])
 def test_save_video_refuses_anything_but_false_true_last(value) -> None:
     with pytest.raises(ConfigError, match=r"save_video=.* is invalid; valid values: false, true"):
-        video_module.check_save_video(value)
-    assert video_module.check_save_video("last") == "last"
+        schema.check_save_video(value)
+    assert schema.check_save_video("last") == "last"
 
 
 def test_missing_packages_are_one_line_naming_what_to_install(monkeypatch, tmp_path) -> None:

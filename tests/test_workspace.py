@@ -15,6 +15,7 @@ import torch
 from conftest import compose_cfg
 from helpers import kill_after_checkpoint_and_resume
 
+from selfref.config import compose
 from selfref.errors import ConfigError, NonFiniteError, WriteFailed
 from selfref.train.checkpoint import snapshot_path
 from selfref.train.workspace import Workspace
@@ -419,10 +420,11 @@ def test_snapshot_round_trip_restores_pretrained_networks(tmp_path, tiny):
     ],
 )
 def test_bad_numbers_are_refused_before_anything_is_written(tmp_path, tiny, override, message):
-    """In the constructor, before the check for a finished run: a bad value is refused even
-    where a finished run's directory would have been reused."""
+    """When composed (a value of the wrong type) or in the constructor, before the check for a
+    finished run: a bad value is refused even where a finished run's directory would have been
+    reused."""
     *agent, override = override.split(" ")
-    cfg = compose_cfg("finetune", [*(agent or ["agent=ddpg"]), f"task={TASK}", *tiny, override])
     with pytest.raises(ConfigError, match=message):
+        cfg = compose("finetune", [*(agent or ["agent=ddpg"]), f"task={TASK}", *tiny, override])
         Workspace(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()

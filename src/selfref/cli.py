@@ -18,7 +18,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from selfref import config
+from selfref import config, schema
 from selfref.config import CONFIG_PATH, validate_overrides
 from selfref.errors import ConfigError, RunStopped, fail
 from selfref.utils import flush_denormals, keep_freed_memory
@@ -71,11 +71,13 @@ _existed_before: Path | None = None
 
 def _check_composed(command: str, overrides: Sequence[str]) -> None:
     """Compose the run's config as Hydra will, before Hydra makes its run directory: an
-    override Hydra refuses, an interpolation that does not resolve (`seed=${nope}`) or a
-    root_dir that cannot be written is one line, with nothing created."""
+    override Hydra refuses, a value of the wrong type or out of range, an interpolation that
+    does not resolve (`seed=${nope}`) or a root_dir that cannot be written is one line, with
+    nothing created."""
     global _existed_before
-    cfg = config.compose(command, overrides)
+    cfg = config.compose(command, overrides)  # types are checked as the overrides merge
     config.resolve(cfg, overrides)
+    schema.check(cfg)  # ranges and choices
     _existed_before = config.check_writable(cfg)
 
 

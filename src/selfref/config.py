@@ -10,6 +10,7 @@ created.
 from __future__ import annotations
 
 import itertools
+import re
 import tempfile
 import threading
 from collections.abc import Iterator, Sequence
@@ -23,12 +24,18 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf, open_dict
-from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
+from omegaconf.errors import (
+    ConfigAttributeError,
+    ConfigKeyError,
+    OmegaConfBaseException,
+    ValidationError,
+)
 
-from selfref import envs
+from selfref import envs, schema
 from selfref.errors import ConfigError, first_line
 
 CONFIG_PATH = str(Path(__file__).parent / "configs")
+schema.register()  # the yaml configs start from its dataclasses
 
 
 def _run_name(agent: str, sr: DictConfig) -> str:
@@ -61,6 +68,15 @@ def hydra_context() -> Iterator[None]:
 
 
 def _override_error(exc: BaseException, context: str) -> ConfigError:
+    cause = exc.__cause__
+    key = getattr(cause, "full_key", None)
+    if isinstance(cause, ValidationError) and key:  # a value of the wrong type (selfref.schema)
+        key = re.sub(r"\[\d+\]$", "", key)  # snapshots[0] → snapshots
+        value = cause.value
+        given = re.search(r"Error merging override (\S.*)$", str(exc).strip().splitlines()[0])
+        if given:  # the whole value as given (snapshots=[a], not its first element)
+            value = parse_overrides([given[1]])[0].value()
+        return ConfigError(f"{key}={value!r} is invalid; {schema.valid_values(key)}")
     lines = str(exc).strip().splitlines()
     hint = f" {lines[1]}" if len(lines) > 1 and lines[1].startswith("To append") else ""
     return ConfigError(f"{context}: {first_line(exc)}{hint}")

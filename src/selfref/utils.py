@@ -27,14 +27,6 @@ from torch import nn
 from selfref.errors import ConfigError, first_line
 
 
-def check_device(name: object) -> None:
-    """`device=` is auto, cpu, cuda, cuda:<index> or mps."""
-    if not isinstance(name, str) or not re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", name):
-        raise ConfigError(
-            f"device={name!r} is invalid; valid choices: auto, cpu, cuda, cuda:<index>, mps"
-        )
-
-
 def pick_device(name: str = "auto") -> torch.device:
     """`auto` means CUDA when present, else CPU: nothing in selfref assumes a GPU."""
     if name == "auto":

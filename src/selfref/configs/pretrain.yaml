@@ -1,17 +1,12 @@
 # selfref pretrain agent=<method> domain=<domain> seed=<n>
-# Reward-free pretraining on the domain's primal task; snapshots at the listed frames.
+# Reward-free pretraining on the domain's primal task. Every setting, its type, default and
+# valid values: selfref/schema.py (PretrainConfig); this file selects the config groups.
 defaults:
-  - common
+  - pretrain_schema
   - agent: rnd
   - sr: "off"
   - override hydra/job_logging: stdout
   - _self_
-
-phase: pretrain
-domain: walker
-num_train_frames: 2000010
-snapshots: [100000, 500000, 1000000, 2000000]
-run_dir: ${root_dir}/pretrain/${domain}/${run_name:${agent.name},${sr}}/seed${seed}
 
 hydra:
   run:

@@ -14,15 +14,7 @@ import numpy as np
 from selfref.errors import ConfigError
 from selfref.utils import file_mode
 
-#: What `save_video` accepts: off, every evaluation (URLB), or only the final one (the demo).
-VIDEO_CHOICES: tuple[bool | str, ...] = (False, True, "last")
 VIDEO_DIR = "eval_video"
-
-
-def check_save_video(value: Any) -> bool | str:
-    if value not in VIDEO_CHOICES or (value != "last" and not isinstance(value, bool)):
-        raise ConfigError(f"save_video={value!r} is invalid; valid values: false, true, last")
-    return value  # type: ignore[no-any-return]
 
 
 def camera_for(domain: str) -> int:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from selfref import envs
+from selfref import envs, schema
 from selfref.agents import DDPG, check_agent, check_method_settings
 from selfref.config import changed_settings
 from selfref.envs.wrapper import TimeStep
@@ -34,7 +34,6 @@ from selfref.errors import (
     NonFiniteError,
     Preempted,
     WriteFailed,
-    check_range,
     first_line,
 )
 from selfref.replay import Batch, ReplayBuffer
@@ -50,13 +49,12 @@ from selfref.train.checkpoint import (
 )
 from selfref.train.hooks import Episode, ForgettingProbes, Hook, MethodSkills, SelfReferenceHook
 from selfref.train.logger import Logger, start_wandb
-from selfref.train.video import VIDEO_DIR, VideoRecorder, camera_for, check_save_video
+from selfref.train.video import VIDEO_DIR, VideoRecorder, camera_for
 from selfref.utils import (
     RunLock,
     StopRequest,
     atomic_torch_save,
     atomic_write_text,
-    check_device,
     first_non_finite,
     flush_denormals,
     keep_freed_memory,
@@ -71,52 +69,8 @@ WRITE_ERRNOS = frozenset(
 )
 
 
-#: finetune.yaml's `init` block and the values configs written before it existed mean (URLB's).
+#: `schema.InitConfig`, and what configs written before it existed mean (URLB's values).
 INIT_DEFAULTS = {"critic": True, "critic_target": False, "method": True}
-
-
-def _check_values(cfg: DictConfig) -> None:
-    for key in (
-        "action_repeat",
-        "num_train_frames",
-        "replay.capacity",
-        "replay.nstep",
-        "ddpg.hidden_dim",
-        "ddpg.batch_size",
-        "ddpg.update_every_steps",
-    ):
-        value = OmegaConf.select(cfg, key)
-        if not isinstance(value, int) or value < 1:
-            raise ConfigError(f"{key}={value!r} is invalid; valid values: integers >= 1")
-    for key in ("seed", "num_seed_frames", "checkpoint_every_frames", "eval_every_frames"):
-        value = OmegaConf.select(cfg, key, default=0)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-            raise ConfigError(f"{key}={value!r} is invalid; valid values: integers >= 0")
-    snapshots = OmegaConf.select(cfg, "snapshots", default=[])
-    if (not OmegaConf.is_list(snapshots) and not isinstance(snapshots, list)) or not all(
-        isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in snapshots
-    ):
-        shown = OmegaConf.to_container(snapshots) if OmegaConf.is_config(snapshots) else snapshots
-        raise ConfigError(
-            f"snapshots={shown!r} is invalid; valid values: a list of frame counts >= 1, "
-            "e.g. [100000,500000]"
-        )
-    check_device(cfg.device)
-    if cfg.phase == "finetune":
-        value = cfg.num_eval_episodes  # the score is their mean: none would make it NaN
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ConfigError(
-                f"num_eval_episodes={value!r} is invalid; valid values: integers >= 1"
-            )
-    # (low, high, low included, high included) for the real-valued settings.
-    ranges = {
-        "replay.discount": (0.0, 1.0, False, True),
-        "ddpg.lr": (0.0, math.inf, False, False),
-        "ddpg.critic_target_tau": (0.0, 1.0, False, True),
-        "ddpg.stddev_clip": (0.0, math.inf, True, False),
-    }
-    for key, bounds in ranges.items():
-        check_range(key, OmegaConf.select(cfg, key), *bounds)
 
 
 # ------------------------------------------------------------------------------------- the loop
@@ -144,7 +98,7 @@ class Workspace:
         if self.phase not in ("pretrain", "finetune"):
             raise ConfigError(f"unknown phase {self.phase!r}; valid choices: pretrain, finetune")
         self.pretrain = self.phase == "pretrain"
-        _check_values(cfg)  # types and ranges first: seed=abc must not reach a file name
+        schema.check(cfg)  # types and ranges first: seed=abc must not reach a file name
         self.agent_name: str = cfg.agent.name
         check_agent(self.agent_name, pretrain=self.pretrain)
         settings: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
@@ -163,23 +117,11 @@ class Workspace:
         #: What finetuning copies from the snapshot (`DDPG.init_from_pretrained`).
         self.init: dict[str, bool] = {}
         for key, default in INIT_DEFAULTS.items():
-            value = OmegaConf.select(cfg, f"init.{key}", default=default)
-            if not isinstance(value, bool):
-                raise ConfigError(f"init.{key}={value!r} is invalid; valid values: true, false")
-            self.init[key] = value
+            self.init[key] = OmegaConf.select(cfg, f"init.{key}", default=default)
         self.urlb_sampling = OmegaConf.select(cfg, "replay.urlb_sampling", default=False)
-        if not isinstance(self.urlb_sampling, bool):
-            raise ConfigError(
-                f"replay.urlb_sampling={self.urlb_sampling!r} is invalid; valid values: true, false"
-            )
         self.sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
         #: The name runs and snapshots are filed under: the agent, plus SR and its mode.
         self.run_name = self.agent_name + self.sr_cfg.tag
-        if cfg.matmul_precision not in ("highest", "high", "medium"):
-            raise ConfigError(
-                f"unknown matmul_precision {cfg.matmul_precision!r}; "
-                "valid choices: highest, high, medium"
-            )
         self.snapshot: dict[str, Any] | None = None
         self.snapshot_file: Path | None = None
         self.pretrain_frames = 0
@@ -201,10 +143,8 @@ class Workspace:
             )
             self.pretrain_frames = int(self.snapshot["frames"])
         #: Evaluation videos (URLB's save_video): false, true (every evaluation) or last.
-        self.save_video = check_save_video(cfg.get("save_video", False))
-        self.use_wandb = cfg.get("use_wandb", False)
-        if not isinstance(self.use_wandb, bool):
-            raise ConfigError(f"use_wandb={self.use_wandb!r} is invalid; valid values: true, false")
+        self.save_video: bool | str = cfg.get("save_video", False)
+        self.use_wandb: bool = cfg.get("use_wandb", False)
         self.forgetting = bool(cfg.get("forgetting", False))
         if self.forgetting and self.agent_name == "ddpg":
             raise ConfigError(

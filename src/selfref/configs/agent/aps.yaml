@@ -1,4 +1,4 @@
-# APS (Liu & Abbeel, 2021). Only APS's own hyperparameters (URLB's aps.yaml); DDPG's are in common.yaml.
+# APS (Liu & Abbeel, 2021). Only APS's own hyperparameters (URLB's aps.yaml); DDPG's are in selfref/schema.py.
 name: aps
 sf_dim: 10                    # successor-feature / task dimension (= skill_dim)
 update_task_every_step: 5     # pretraining: a new random unit w every 5 steps

@@ -1,5 +1,5 @@
 # APT (Liu & Abbeel, 2021), URLB's states form. Only APT's own hyperparameters; the DDPG ones (and
-# the hidden size its ICM models share) are in common.yaml.
+# the hidden size its ICM models share) are in selfref/schema.py.
 name: apt
 representation: icm  # icm: learned φ (URLB's icm_apt); state: the raw state (URLB's ind_apt)
 rep_dim: 512

@@ -1,4 +1,4 @@
-# CIC (Laskin et al., 2022). Only CIC's own hyperparameters (its cic.yaml and APTArgs); DDPG's are in common.yaml.
+# CIC (Laskin et al., 2022). Only CIC's own hyperparameters (its cic.yaml and APTArgs); DDPG's are in selfref/schema.py.
 name: cic
 skill_dim: 64
 update_skill_every_step: 50

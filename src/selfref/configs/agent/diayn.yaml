@@ -1,4 +1,4 @@
-# DIAYN (Eysenbach et al., 2018). Only DIAYN's own hyperparameters; the DDPG ones are in common.yaml.
+# DIAYN (Eysenbach et al., 2018). Only DIAYN's own hyperparameters; the DDPG ones are in selfref/schema.py.
 name: diayn
 skill_dim: 16                # one-hot skills, uniform prior
 update_skill_every_step: 50  # resample the skill every 50 steps (also in finetuning, as URLB)

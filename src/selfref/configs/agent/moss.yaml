@@ -1,4 +1,4 @@
-# MOSS (Zhao et al., 2022). CIC's hyperparameters plus the mode logic; DDPG's are in common.yaml.
+# MOSS (Zhao et al., 2022). CIC's hyperparameters plus the mode logic; DDPG's are in selfref/schema.py.
 name: moss
 skill_dim: 64                 # MOSS's README runs (its conf default: 32)
 update_skill_every_step: 50

@@ -1,5 +1,5 @@
 # ProtoRL (Yarats et al., 2021), URLB's states version. Only ProtoRL's own hyperparameters; the
-# DDPG ones are in common.yaml. URLB key names, except encoder_target_tau (no encoder for states:
+# DDPG ones are in selfref/schema.py. URLB key names, except encoder_target_tau (no encoder for states:
 # the EMA is the predictor's) and the Sinkhorn iteration count (hard-coded 3 in URLB).
 name: proto
 pred_dim: 128

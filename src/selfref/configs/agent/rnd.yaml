@@ -1,4 +1,4 @@
-# RND (Burda et al., 2018). Only RND's own hyperparameters; the DDPG ones are in common.yaml.
+# RND (Burda et al., 2018). Only RND's own hyperparameters; the DDPG ones are in selfref/schema.py.
 name: rnd
 rep_dim: 512
 lr: 1.0e-4

@@ -1,4 +1,4 @@
-# SMM (Lee et al., 2019). Only SMM's own hyperparameters; the DDPG ones are in common.yaml.
+# SMM (Lee et al., 2019). Only SMM's own hyperparameters; the DDPG ones are in selfref/schema.py.
 name: smm
 skill_dim: 4                 # one-hot skills, one per episode
 sp_lr: 1.0e-3                # skill discriminator d(z|s)
