@@ -41,11 +41,8 @@ schema.register()  # the yaml configs start from its dataclasses
 def _run_name(agent: str, sr: DictConfig) -> str:
     """`<agent>`, or with Self-Reference `<agent>_sr[-<mode>][-<setting><value>…]`: the name
     runs and snapshots are filed under (the `run_dir` interpolation)."""
-    # Imported here: selfref.sr loads torch, which composing a report's config does not need.
-    from selfref.sr import SRConfig
-
     try:
-        return agent + SRConfig.from_dict(OmegaConf.to_container(sr)).tag  # type: ignore[arg-type]
+        return agent + schema.SRConfig.from_dict(OmegaConf.to_container(sr)).tag  # type: ignore[arg-type]
     except (ConfigError, TypeError):
         return agent + "_sr-invalid"  # the workspace refuses the run with the precise error
 

@@ -1,12 +1,13 @@
-"""Every run setting shared by the methods, declared once: its type, its default and its valid
-values, as dataclasses in Hydra's ConfigStore.
+"""Every run setting shared by the methods, and Self-Reference's, declared once: its type, its
+default and its valid values, as dataclasses in Hydra's ConfigStore.
 
 `pretrain.yaml` and `finetune.yaml` start from `PretrainConfig` / `FinetuneConfig` and only
-select the config groups (`agent`, `sr`) and Hydra's settings. OmegaConf checks each value's
-type as it is merged (an override included); `check` checks the ranges and choices the field
-metadata declares. Both report one line naming the value and what is valid
-(`config.compose` turns OmegaConf's errors into that line). The agent and sr groups are still
-checked by their owners (`agents.check_method_settings`, `sr.SRConfig`).
+select the config groups (`agent`, `sr`) and Hydra's settings; `sr/on.yaml` and `sr/off.yaml`
+start from `SRConfig` and set `enabled`. OmegaConf checks each value's type as it is merged (an
+override included); `check` and `SRConfig.validate` check the ranges and choices the field
+metadata declares. Both report one line naming the value and what is valid (`config.compose`
+turns OmegaConf's errors into that line). The agent group is still checked by its owner
+(`agents.check_method_settings`, against each method's constructor).
 
 This module imports no torch: a bad value costs a second, not the training stack's import.
 """
@@ -15,8 +16,9 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import MISSING, dataclass, field, fields, is_dataclass
-from typing import Any, Optional
+from collections.abc import Mapping
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
+from typing import Any, ClassVar, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
@@ -187,15 +189,146 @@ class FinetuneConfig(CommonConfig):
     )
 
 
+# ------------------------------------------------------------------- Self-Reference (sr=on)
+SR_MODES = ("query", "nn", "random", "noise")
+SR_ENCODERS = ("linear", "mlp")
+SR_BACKENDS = ("auto", "faiss", "torch")
+
+
+@dataclass
+class PPOConfig:
+    """The query module's PPO: CleanRL's ppo_continuous_action defaults."""
+
+    lr: float = interval(3e-4, 0.0, math.inf, False, False)
+    num_steps: int = at_least(1, 2048)
+    gamma: float = interval(0.99, 0.0, 1.0, True, True)
+    gae_lambda: float = interval(0.95, 0.0, 1.0, True, True)
+    num_minibatches: int = at_least(1, 32)
+    update_epochs: int = at_least(1, 10)
+    norm_adv: bool = True
+    clip_coef: float = interval(0.2, 0.0, math.inf, False, False)
+    clip_vloss: bool = True
+    ent_coef: float = interval(0.0, 0.0, math.inf, True, False)
+    vf_coef: float = interval(0.5, 0.0, math.inf, True, False)
+    max_grad_norm: float = interval(0.5, 0.0, math.inf, False, True)  # inf: no clipping
+    anneal_lr: bool = True
+    norm_reward: bool = True
+    identity_coef: float = interval(1.0, 0.0, math.inf, True, False)  # λ of ||E[q] - s||
+    hidden_dim: int = at_least(1, 64)
+
+
+@dataclass
+class SRConfig:
+    """Self-Reference (paper, Table of SR hyperparameters; docs/sr.md): `sr=on` turns it on,
+    and every key can be overridden, e.g. sr.mode=nn sr.k=5."""
+
+    enabled: bool = False
+    #: query (learned) | nn (query = current state) | random (uniform keys) | noise (u ~ N(0,1)).
+    mode: str = one_of("query", *SR_MODES)
+    k: int = at_least(1, 10)  # neighbours (keys) per query
+    D: int = at_least(1, 5)  # states per retrieved trajectory
+    #: Retrievable states: the latest `window` states of finished episodes (>= k * D).
+    window: int = at_least(1, 100_000)
+    ref_dim: int = at_least(1, 256)  # U, the reference vector's (and the attention's) width
+    heads: int = at_least(1, 4)  # attention heads (U must divide by it)
+    encoder: str = one_of("linear", *SR_ENCODERS)  # K/V encoders (linear: the fast path)
+    out_proj: bool = True  # the attention's output projection
+    #: kNN: auto (faiss on GPU, torch matmul+topk on CPU) | faiss | torch.
+    backend: str = one_of("auto", *SR_BACKENDS)
+    requery: bool = False  # re-run query + search on each minibatch instead of stored key ids
+    freeze_critic_aggregator: bool = True  # in finetuning from a snapshot (paper, appendix)
+    #: The actor update takes the critic's (action-free) reference term from the critic update
+    #: of the same step instead of recomputing it after the critic's optimiser step: a speed
+    #: shortcut that changes the update (the actor sees the pre-step critic term), so opt-in.
+    reuse_critic_reference: bool = False
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SRConfig:
+        d = dict(d)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown sr keys: {', '.join(unknown)}; valid: {', '.join(known)}")
+        ppo = dict(d.pop("ppo", {}) or {})
+        ppo_known = {f.name for f in fields(PPOConfig)}
+        bad = sorted(set(ppo) - ppo_known)
+        if bad:
+            raise ConfigError(
+                f"unknown sr.ppo keys: {', '.join(bad)}; valid: {', '.join(sorted(ppo_known))}"
+            )
+        cfg = cls(**d, ppo=PPOConfig(**ppo))
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        """The declared ranges and choices, and the two that relate settings."""
+        for key, rule in _rules(SRConfig).items():
+            obj, _, name = key.rpartition(".")
+            _check_value(f"sr.{key}", getattr(self.ppo if obj else self, name), rule)
+        if self.window < self.k * self.D:
+            raise ConfigError(
+                f"sr.window={self.window!r} is invalid; valid values: integers >= "
+                f"sr.k * sr.D = {self.k * self.D}"
+            )
+        if self.ref_dim % self.heads:
+            raise ConfigError(
+                f"sr.ref_dim={self.ref_dim} is not divisible by sr.heads={self.heads}; "
+                "choose heads that divide ref_dim"
+            )
+
+    #: Settings that change finetuning only (or a finetuning run's update): they name finetuning
+    #: runs but not the snapshot a finetuning run starts from (`snapshot_tag`).
+    FINETUNE_ONLY: ClassVar[tuple[str, ...]] = (
+        "freeze_critic_aggregator",
+        "requery",
+        "reuse_critic_reference",
+    )
+
+    @property
+    def snapshot_tag(self) -> str:
+        """The tag of the pretraining run whose snapshot finetuning looks for: `tag` with the
+        finetune-only settings at their defaults (a snapshot pretrained with one of them set is
+        passed as `snapshot=<file>`)."""
+        defaults = {f.name: f.default for f in fields(self) if f.name in self.FINETUNE_ONLY}
+        return replace(self, **defaults).tag
+
+    @property
+    def tag(self) -> str:
+        """Suffix of run directory names: '' (off), '_sr', '_sr-nn', '_sr-nn-k5-D3', …: the mode
+        and every setting that changes results and differs from the default, so that runs of
+        different ablations never share a directory (the backend only changes speed)."""
+        if not self.enabled:
+            return ""
+        default = SRConfig(enabled=True)
+        parts = [] if self.mode == "query" else [self.mode]
+        for f in fields(self):
+            if f.name in ("enabled", "mode", "backend", "ppo"):
+                continue
+            value = getattr(self, f.name)
+            if value != getattr(default, f.name):
+                parts.append(f"{f.name}{value}")
+        for f in fields(self.ppo):
+            value = getattr(self.ppo, f.name)
+            if value != getattr(default.ppo, f.name):
+                parts.append(f"ppo.{f.name}{value}")
+        return "_sr" + "".join(f"-{p}" for p in parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
 #: The schema each primary config starts from (its defaults list's first entry).
 SCHEMAS = {"pretrain": PretrainConfig, "finetune": FinetuneConfig}
 
 
 def register() -> None:
-    """Put the schemas in Hydra's ConfigStore (as `<phase>_schema`)."""
+    """Put the schemas in Hydra's ConfigStore: `<phase>_schema`, and `sr/schema` (which
+    sr/on.yaml and sr/off.yaml start from)."""
     store = ConfigStore.instance()
     for phase, node in SCHEMAS.items():
         store.store(name=f"{phase}_schema", node=node)
+    store.store(group="sr", name="schema", node=SRConfig)
 
 
 register()
@@ -217,6 +350,7 @@ def _rules(cls: type = CommonConfig, prefix: str = "") -> dict[str, dict[str, An
 RULES: dict[str, dict[str, Any]] = {}
 for _cls in SCHEMAS.values():
     RULES.update(_rules(_cls))
+RULES.update(_rules(SRConfig, "sr."))
 
 
 def valid_values(key: str) -> str:
@@ -241,25 +375,31 @@ def valid_values(key: str) -> str:
     return "see selfref/schema.py"
 
 
+def _check_value(key: str, value: Any, rule: dict[str, Any]) -> None:
+    if "check" in rule:
+        rule["check"](value)
+        return
+    kind = str(rule["type"])
+    if "low" in rule or kind == "int":
+        low = rule.get("low", -math.inf)
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ConfigError(f"{key}={value!r} is invalid; {valid_values(key)}")
+    elif "interval" in rule:
+        check_range(key, value, *rule["interval"])
+    elif "choices" in rule:
+        if value not in rule["choices"]:
+            raise ConfigError(f"unknown {key} {value!r}; {valid_values(key)}")
+    elif kind == "bool" and not isinstance(value, bool):
+        raise ConfigError(f"{key}={value!r} is invalid; {valid_values(key)}")
+
+
 def check(cfg: DictConfig) -> None:
     """The declared ranges and choices of a composed config (types were checked on merge; a
-    config loaded from a run's config.yaml gets its types checked here too)."""
+    config loaded from a run's config.yaml gets its types checked here too). The sr group is
+    checked by `SRConfig.validate` where it is built."""
     for key, rule in RULES.items():
+        if key.startswith("sr."):
+            continue
         if OmegaConf.select(cfg, key, default=MISSING) is MISSING:
             continue  # the other phase's setting, or one an old config.yaml lacks
-        value = OmegaConf.select(cfg, key)
-        if "check" in rule:
-            rule["check"](value)
-            continue
-        kind = str(rule["type"])
-        if "low" in rule or kind == "int":
-            low = rule.get("low", -math.inf)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"{key}={value!r} is invalid; {valid_values(key)}")
-        elif "interval" in rule:
-            check_range(key, value, *rule["interval"])
-        elif "choices" in rule:
-            if value not in rule["choices"]:
-                raise ConfigError(f"unknown {key} {value!r}; {valid_values(key)}")
-        elif kind == "bool" and not isinstance(value, bool):
-            raise ConfigError(f"{key}={value!r} is invalid; {valid_values(key)}")
+        _check_value(key, OmegaConf.select(cfg, key), rule)

@@ -36,8 +36,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from selfref.agents.extra import ExtraModule
+from selfref.schema import SR_ENCODERS
 
-ENCODERS = ("linear", "mlp")
+ENCODERS = SR_ENCODERS
 
 
 @dataclass(frozen=True)

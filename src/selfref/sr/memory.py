@@ -25,8 +25,9 @@ import torch
 from torch import Tensor
 
 from selfref.errors import ConfigError
+from selfref.schema import SR_BACKENDS
 
-BACKENDS = ("auto", "faiss", "torch")
+BACKENDS = SR_BACKENDS
 
 
 def archive_size(window: int, replay_capacity: int, traj_len: int, max_episode_steps: int) -> int:

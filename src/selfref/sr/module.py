@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -21,149 +20,13 @@ import torch
 from torch import Tensor
 
 from selfref.agents.extra import ExtraModule
-from selfref.errors import ConfigError, check_range
 from selfref.replay import Batch
-from selfref.sr.aggregate import ENCODERS, Aggregator, project_many
-from selfref.sr.memory import BACKENDS, ReferenceMemory
-from selfref.sr.query import PPOConfig, QueryModule
+from selfref.schema import SR_MODES, SRConfig
+from selfref.sr.aggregate import Aggregator, project_many
+from selfref.sr.memory import ReferenceMemory
+from selfref.sr.query import QueryModule
 
-MODES = ("query", "nn", "random", "noise")
-
-
-@dataclass
-class SRConfig:
-    enabled: bool = False
-    mode: str = "query"  # query | nn | random | noise (the paper's reference-vector ablation)
-    k: int = 10
-    D: int = 5
-    window: int = 100_000
-    ref_dim: int = 256
-    heads: int = 4
-    encoder: str = "linear"  # linear | mlp (K/V encoders)
-    out_proj: bool = True  # MHA output projection
-    backend: str = "auto"  # auto | faiss | torch
-    requery: bool = False  # re-run query + search on each minibatch instead of stored ids
-    freeze_critic_aggregator: bool = True  # in finetuning (paper, appendix)
-    # The actor update takes the critic's (action-free) reference term from the critic update
-    # of the same step instead of recomputing it after the critic's optimiser step: a speed
-    # shortcut that changes the update (the actor sees the pre-step critic term), so opt-in.
-    reuse_critic_reference: bool = False
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> SRConfig:
-        d = dict(d)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"unknown sr keys: {', '.join(unknown)}; valid: {', '.join(known)}")
-        ppo = dict(d.pop("ppo", {}) or {})
-        ppo_known = {f.name for f in fields(PPOConfig)}
-        bad = sorted(set(ppo) - ppo_known)
-        if bad:
-            raise ConfigError(
-                f"unknown sr.ppo keys: {', '.join(bad)}; valid: {', '.join(sorted(ppo_known))}"
-            )
-        cfg = cls(**d, ppo=PPOConfig(**ppo))
-        cfg.validate()
-        return cfg
-
-    def validate(self) -> None:
-        if self.mode not in MODES:
-            raise ConfigError(f"unknown sr.mode {self.mode!r}; valid choices: {', '.join(MODES)}")
-        for key in ("k", "D", "ref_dim", "heads"):
-            _integer_at_least(key, getattr(self, key), 1)
-        _integer_at_least(
-            "window", self.window, self.k * self.D, f"sr.k * sr.D = {self.k * self.D}"
-        )
-        if self.ref_dim % self.heads:
-            raise ConfigError(
-                f"sr.ref_dim={self.ref_dim} is not divisible by sr.heads={self.heads}; "
-                "choose heads that divide ref_dim"
-            )
-        if self.encoder not in ENCODERS:
-            raise ConfigError(
-                f"unknown sr.encoder {self.encoder!r}; valid choices: {', '.join(ENCODERS)}"
-            )
-        if self.backend not in BACKENDS:
-            raise ConfigError(
-                f"unknown sr.backend {self.backend!r}; valid choices: {', '.join(BACKENDS)}"
-            )
-        own = (
-            "enabled",
-            "requery",
-            "out_proj",
-            "freeze_critic_aggregator",
-            "reuse_critic_reference",
-        )
-        ppo = ("norm_adv", "clip_vloss", "anneal_lr", "norm_reward")
-        flags = {k: getattr(self, k) for k in own} | {f"ppo.{k}": getattr(self.ppo, k) for k in ppo}
-        for name, value in flags.items():
-            if not isinstance(value, bool):
-                raise ConfigError(f"sr.{name}={value!r} is invalid; valid values: true, false")
-        for key in ("num_steps", "num_minibatches", "update_epochs", "hidden_dim"):
-            _integer_at_least(f"ppo.{key}", getattr(self.ppo, key), 1)
-        # (low, high, low included, high included) for each real-valued PPO setting.
-        ranges = {
-            "lr": (0.0, math.inf, False, False),
-            "gamma": (0.0, 1.0, True, True),
-            "gae_lambda": (0.0, 1.0, True, True),
-            "clip_coef": (0.0, math.inf, False, False),
-            "ent_coef": (0.0, math.inf, True, False),
-            "vf_coef": (0.0, math.inf, True, False),
-            "max_grad_norm": (0.0, math.inf, False, True),  # inf: no clipping
-            "identity_coef": (0.0, math.inf, True, False),
-        }
-        for key, bounds in ranges.items():
-            check_range(f"sr.ppo.{key}", getattr(self.ppo, key), *bounds)
-
-    #: Settings that change finetuning only (or a finetuning run's update): they name finetuning
-    #: runs but not the snapshot a finetuning run starts from (`snapshot_tag`).
-    FINETUNE_ONLY: ClassVar[tuple[str, ...]] = (
-        "freeze_critic_aggregator",
-        "requery",
-        "reuse_critic_reference",
-    )
-
-    @property
-    def snapshot_tag(self) -> str:
-        """The tag of the pretraining run whose snapshot finetuning looks for: `tag` with the
-        finetune-only settings at their defaults (a snapshot pretrained with one of them set is
-        passed as `snapshot=<file>`)."""
-        defaults = {f.name: f.default for f in fields(self) if f.name in self.FINETUNE_ONLY}
-        return replace(self, **defaults).tag
-
-    @property
-    def tag(self) -> str:
-        """Suffix of run directory names: '' (off), '_sr', '_sr-nn', '_sr-nn-k5-D3', …: the mode
-        and every setting that changes results and differs from the default, so that runs of
-        different ablations never share a directory (the backend only changes speed)."""
-        if not self.enabled:
-            return ""
-        default = SRConfig(enabled=True)
-        parts = [] if self.mode == "query" else [self.mode]
-        for f in fields(self):
-            if f.name in ("enabled", "mode", "backend", "ppo"):
-                continue
-            value = getattr(self, f.name)
-            if value != getattr(default, f.name):
-                parts.append(f"{f.name}{value}")
-        for f in fields(self.ppo):
-            value = getattr(self.ppo, f.name)
-            if value != getattr(default.ppo, f.name):
-                parts.append(f"ppo.{f.name}{value}")
-        return "_sr" + "".join(f"-{p}" for p in parts)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-def _integer_at_least(name: str, value: Any, low: int, shown: str | None = None) -> None:
-    """Refuse `sr.<name>` unless it is an integer (not a bool) ≥ low (named `shown`)."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ConfigError(
-            f"sr.{name}={value!r} is invalid; valid values: integers >= {shown or low}"
-        )
+MODES = SR_MODES
 
 
 class SelfReference:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,27 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from selfref.replay import Batch
-
-
-@dataclass
-class PPOConfig:
-    lr: float = 3e-4
-    num_steps: int = 2048
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    num_minibatches: int = 32
-    update_epochs: int = 10
-    norm_adv: bool = True
-    clip_coef: float = 0.2
-    clip_vloss: bool = True
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    anneal_lr: bool = True
-    norm_reward: bool = True
-    identity_coef: float = 1.0  # λ of the identity loss
-    hidden_dim: int = 64
-
+from selfref.schema import PPOConfig
 
 LOG_2PI = math.log(2 * math.pi)
 

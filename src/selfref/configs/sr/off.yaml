@@ -1,6 +1,6 @@
-# No Self-Reference (the default). The keys of sr/on.yaml stay overridable.
+# No Self-Reference (the default). The keys of selfref/schema.py's SRConfig stay overridable.
 defaults:
-  - "on"
+  - schema
   - _self_
 
 enabled: false
