@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from selfref.envs import TimeStep
+from selfref.envs.wrapper import random_state_from_dict, random_state_to_dict
 
 GOAL = np.array([0.5, 0.5])
 
@@ -55,20 +56,10 @@ class FakeEnv:
         return TimeStep(dm_env.StepType.MID, reward, 1.0, self._obs())
 
     def get_rng_state(self) -> dict[str, Any]:
-        name, keys, pos, has_gauss, cached = self._random.get_state(legacy=True)
-        return {
-            "name": str(name),
-            "keys": [int(k) for k in keys],
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached_gaussian": float(cached),
-        }
+        return random_state_to_dict(self._random)
 
     def set_rng_state(self, state: dict[str, Any]) -> None:
-        keys = np.asarray(state["keys"], np.uint32)
-        self._random.set_state(
-            (state["name"], keys, state["pos"], state["has_gauss"], state["cached_gaussian"])
-        )
+        random_state_from_dict(self._random, state)
 
     def get_state(self) -> dict[str, Any]:
         return {"pos": self._pos.tolist(), "vel": self._vel.tolist(), "t": self._t}

@@ -139,27 +139,11 @@ class Env:
 
     def get_rng_state(self) -> dict[str, Any]:
         """The task RNG's state as JSON-able primitives, so a resumed run resets identically."""
-        name, keys, pos, has_gauss, cached_gaussian = self._random.get_state(legacy=True)
-        return {
-            "name": str(name),
-            "keys": [int(k) for k in keys],
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached_gaussian": float(cached_gaussian),
-        }
+        return random_state_to_dict(self._random)
 
     def set_rng_state(self, state: dict[str, Any]) -> None:
         """Restore in place: the task and the environment hold the same RandomState object."""
-        keys = np.asarray(state["keys"], dtype=np.uint32)
-        self._random.set_state(
-            (
-                str(state["name"]),
-                keys,
-                int(state["pos"]),
-                int(state["has_gauss"]),
-                float(state["cached_gaussian"]),
-            )
-        )
+        random_state_from_dict(self._random, state)
 
     def get_state(self) -> dict[str, Any]:
         """The episode in progress, for a checkpoint taken mid-episode (on a stop signal):
@@ -193,6 +177,32 @@ class Env:
             f"Env({self.task_name!r}, obs_dim={self.obs_dim}, action_dim={self.action_dim}, "
             f"action_repeat={self.action_repeat})"
         )
+
+
+def random_state_to_dict(random: np.random.RandomState) -> dict[str, Any]:
+    """A RandomState's state as JSON-able primitives (for checkpoints)."""
+    name, keys, pos, has_gauss, cached_gaussian = random.get_state(legacy=True)
+    return {
+        "name": str(name),
+        "keys": [int(k) for k in keys],
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached_gaussian),
+    }
+
+
+def random_state_from_dict(random: np.random.RandomState, state: dict[str, Any]) -> None:
+    """Restore `random_state_to_dict`'s state in place."""
+    keys = np.asarray(state["keys"], dtype=np.uint32)
+    random.set_state(
+        (
+            str(state["name"]),
+            keys,
+            int(state["pos"]),
+            int(state["has_gauss"]),
+            float(state["cached_gaussian"]),
+        )
+    )
 
 
 def _task_random(env: dm_env.Environment) -> np.random.RandomState:
