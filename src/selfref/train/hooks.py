@@ -9,7 +9,7 @@ Three ship with selfref, and run in this order at each point:
 - `ForgettingProbes`: the intrinsic return of the policy's episodes and its KL drift from the
   pretrained policy (`selfref.train.forgetting`), measured on forked generators.
 
-One frame, with the points (▸) in order::
+One frame, with the points (▸) in order (`start` comes once, before the first)::
 
     ▸ episode_start      (after a reset)
     ▸ before_act         skills resample; SR retrieves key ids for the state
@@ -22,7 +22,7 @@ One frame, with the points (▸) in order::
     ▸ episode_end        skill search by return; the probes' episode values
       log, check, snapshot, checkpoint, reset
 
-Evaluation episodes call `episode_start`-free `before_eval_act` only: evaluation stores nothing.
+Evaluation episodes call only `before_eval_act`, before each action: evaluation stores nothing.
 Results depend on the order of random draws, so a hook draws from the run's streams only where
 the reference loop does (the probes fork theirs).
 """
