@@ -10,6 +10,11 @@ class ConfigError(ValueError):
     """Bad user input: a one-line message naming the bad value and the valid choices."""
 
 
+def interval_text(low: float, high: float, low_in: bool, high_in: bool) -> str:
+    """`(0, inf)`, `(0, 1]`: an interval as the one-line errors write it."""
+    return f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+
+
 def check_range(
     name: str, value: object, low: float, high: float, low_in: bool, high_in: bool
 ) -> None:
@@ -20,7 +25,7 @@ def check_range(
     inside = real and (value >= low if low_in else value > low)  # type: ignore[operator]
     inside = inside and (value <= high if high_in else value < high)  # type: ignore[operator]
     if not inside:
-        span = f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+        span = interval_text(low, high, low_in, high_in)
         raise ConfigError(f"{name}={value!r} is invalid; valid range: {span}")
 
 

@@ -23,7 +23,7 @@ from typing import Any, ClassVar, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from selfref.errors import ConfigError, check_range
+from selfref.errors import ConfigError, check_range, interval_text
 
 
 # ------------------------------------------------------------------------- declaring a value
@@ -361,8 +361,7 @@ def valid_values(key: str) -> str:
     if "low" in rule:
         return f"valid values: integers >= {rule['low']}"
     if "interval" in rule:
-        low, high, low_in, high_in = rule["interval"]
-        return f"valid range: {'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+        return f"valid range: {interval_text(*rule['interval'])}"
     if "choices" in rule:
         return f"valid choices: {', '.join(map(str, rule['choices']))}"
     kind = str(rule.get("type", ""))
