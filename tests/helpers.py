@@ -176,3 +176,13 @@ def kill_after_checkpoint_and_resume(cmd: list[str], run: Path) -> str:
     assert out.returncode == 0, out.stderr
     assert "resuming from" in out.stdout
     return out.stdout
+
+
+def composed_agent(name: str) -> dict:
+    """The agent group as `selfref pretrain agent=<name>` composes it (name included)."""
+    from omegaconf import OmegaConf
+
+    from selfref import config
+
+    cfg = config.compose("pretrain", [f"agent={name}"])
+    return OmegaConf.to_container(cfg.agent)  # type: ignore[return-value]

@@ -4,16 +4,13 @@ known w recovered, fitted once, at the right step)."""
 
 from __future__ import annotations
 
-import inspect
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
-import yaml
 from helpers import (
     assert_backbone_updates_lower_the_loss,
     assert_intrinsic_reward,
+    composed_agent,
     flat,
     random_batch,
     restore_into,
@@ -22,9 +19,9 @@ from helpers import (
 
 from selfref.agents.aps import APS
 from selfref.agents.ddpg import DDPG
-from selfref.config import CONFIG_PATH
 from selfref.errors import ConfigError
 from selfref.replay import Batch, ReplayBuffer
+from selfref.schema import method_config
 
 OBS, ACT, B, SF = 5, 3, 32, 10
 
@@ -149,12 +146,9 @@ def test_compute_reward_with_reference_takes_neighbours_from_the_reference():
     np.testing.assert_allclose(reward.numpy(), want, rtol=1e-4, atol=1e-6)
 
 
-def test_yaml_defaults_are_the_constructors_and_urlbs():
-    cfg = yaml.safe_load((Path(CONFIG_PATH) / "agent" / "aps.yaml").read_text())
-    params = inspect.signature(APS).parameters
-    for key, value in cfg.items():
-        if key != "name":
-            assert params[key].default == value, key
+def test_defaults_are_the_configs_and_urlbs():
+    cfg = composed_agent("aps")
+    assert APS(OBS, ACT).cfg == method_config(cfg)  # the constructor's defaults are the config's
     assert (cfg["knn_k"], cfg["knn_avg"], cfg["knn_rms"], cfg["knn_clip"]) == (12, True, True, 1e-4)
     assert cfg["sf_dim"] == 10 and cfg["update_task_every_step"] == 5
     assert cfg["reward_after_update"] is True and cfg["num_init_steps"] == 4096
@@ -216,7 +210,7 @@ def test_the_normal_equations_solve_the_same_least_squares_and_round_the_same_ev
     urlb = make(task_solver="lstsq")
     urlb.fit_task(next_obs, reward)
     np.testing.assert_allclose(urlb.task.numpy(), aps.task.numpy(), rtol=0, atol=1e-5)
-    with pytest.raises(ConfigError, match=r"agent.task_solver='qr' is invalid; valid choices"):
+    with pytest.raises(ConfigError, match=r"unknown agent.task_solver 'qr'; valid choices: normal"):
         make(task_solver="qr")
 
 

@@ -5,17 +5,15 @@ by return)."""
 
 from __future__ import annotations
 
-import inspect
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-import yaml
 from helpers import (
     assert_backbone_updates_lower_the_loss,
     assert_intrinsic_reward,
+    composed_agent,
     random_batch,
     restore_into,
     skill_change_steps,
@@ -23,9 +21,9 @@ from helpers import (
 
 from selfref.agents.cic import CIC, cic_cpc_loss, cpc_loss
 from selfref.agents.ddpg import DDPG
-from selfref.config import CONFIG_PATH
 from selfref.errors import ConfigError
 from selfref.replay import Batch
+from selfref.schema import method_config
 
 OBS, ACT, B, Z = 5, 3, 32, 8
 SMALL = 20  # rows of the hand-checked batches (k = 16 needs at least 16)
@@ -183,12 +181,9 @@ def test_cic_code_cpc_loss_by_hand():
     assert cic.contrastive_loss(q, k)[0].item() == pytest.approx(loss.item())
 
 
-def test_yaml_defaults_are_the_constructors_and_cic_codes():
-    cfg = yaml.safe_load((Path(CONFIG_PATH) / "agent" / "cic.yaml").read_text())
-    params = inspect.signature(CIC).parameters
-    for key, value in cfg.items():
-        if key != "name":
-            assert params[key].default == value, key
+def test_defaults_are_the_configs_and_cic_codes():
+    cfg = composed_agent("cic")
+    assert CIC(OBS, ACT).cfg == method_config(cfg)  # the constructor's defaults are the config's
     # CIC's code: APTArgs (k 16, average, rms, clip 5e-4), cic.yaml, reward after the update,
     # the RMS's S (a variance) as the divisor, the fixed finetuning skill.
     assert {k: cfg[k] for k in ("knn_k", "knn_avg", "knn_rms", "knn_clip", "skill_dim")} == {

@@ -149,3 +149,22 @@ def test_a_switch_that_is_not_true_or_false_is_refused(name, key):
 
     with pytest.raises(ConfigError, match=rf"agent\.{key}='maybe' is invalid; valid values: true"):
         make_agent(name, OBS, ACT, torch.device("cpu"), DDPG_CFG, {key: "maybe"}, num_expl_steps=0)
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_each_setting_is_declared_once_in_its_config(name):
+    """`agent=<name>` composes to the method's config, whose defaults the constructor takes;
+    a key the config lacks is refused in one line naming the valid ones."""
+    from dataclasses import asdict
+
+    from helpers import composed_agent
+
+    from selfref.errors import ConfigError
+    from selfref.schema import METHOD_CONFIGS
+
+    method = METHODS[name](OBS, ACT, hidden_dim=16)
+    assert type(method.cfg) is METHOD_CONFIGS[name]
+    assert asdict(method.cfg) == composed_agent(name)
+    with pytest.raises(ConfigError, match=rf"unknown {name} setting 'no_such_key'; valid: \w"):
+        METHODS[name](OBS, ACT, hidden_dim=16, no_such_key=1)
+    assert set(METHOD_CONFIGS) == {"ddpg", *METHODS}

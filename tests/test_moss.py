@@ -5,25 +5,23 @@ of the out-of-batch reward, and the finetuning skill options (constant by defaul
 from __future__ import annotations
 
 import copy
-import inspect
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-import yaml
 from helpers import (
     assert_intrinsic_reward,
     assert_shares_no_parameters,
+    composed_agent,
     random_batch,
     restore_into,
 )
 
 from selfref.agents.ddpg import DDPG
 from selfref.agents.moss import MOSS
-from selfref.config import CONFIG_PATH
 from selfref.errors import ConfigError
 from selfref.replay import Batch
+from selfref.schema import method_config
 
 OBS, ACT, B, Z = 5, 3, 32, 8
 
@@ -203,7 +201,7 @@ def test_update_through_the_backbone_is_disjoint_from_the_critic():
 def test_finetuning_default_is_moss_readme_constant_skill():
     """MOSS's README finetunes with `agent.search_mode=constant`: `constant_fixed_skill`, 0.5 in
     every dimension whatever the skill mode, kept for the whole run; no search."""
-    assert inspect.signature(MOSS).parameters["skill_search"].default == "constant"
+    assert MOSS(OBS, ACT).cfg.skill_search == "constant"
     for mode in ("sign", "half"):
         moss = make(skill_mode=mode)
         moss.start_finetune(100)
@@ -215,12 +213,9 @@ def test_finetuning_default_is_moss_readme_constant_skill():
         np.testing.assert_array_equal(moss.init_meta()["skill"], np.full(Z, 0.5, np.float32))
 
 
-def test_yaml_defaults_are_the_constructors_and_moss_codes():
-    cfg = yaml.safe_load((Path(CONFIG_PATH) / "agent" / "moss.yaml").read_text())
-    params = inspect.signature(MOSS).parameters
-    for key, value in cfg.items():
-        if key != "name":
-            assert params[key].default == value, key
+def test_defaults_are_the_configs_and_moss_codes():
+    cfg = composed_agent("moss")
+    assert MOSS(OBS, ACT).cfg == method_config(cfg)  # the constructor's defaults are the config's
     # MOSS's conf/intrinsic/multimodal_cic.yaml and particle_based_entropy / update_batch.
     assert (cfg["knn_k"], cfg["knn_avg"], cfg["knn_rms"], cfg["knn_clip"]) == (16, True, True, 5e-4)
     assert (cfg["minus_mean"], cfg["knn_rms_stat"], cfg["knn_source"]) == (True, "var", "obs")

@@ -413,9 +413,9 @@ def test_snapshot_round_trip_restores_pretrained_networks(tmp_path, tiny):
         ("snapshots=5", r"snapshots=5 is invalid"),
         ("agent=diayn agent.skill_dim=0", r"agent.skill_dim=0 is invalid; valid values: integers"),
         ("agent=rnd agent.rep_dim=2.5", r"agent.rep_dim=2.5 is invalid; valid values: integers"),
-        ("agent=cic agent.temperature=-1", r"agent.temperature=-1 is invalid; valid range: \(0,"),
+        ("agent=cic agent.temperature=-1", r"agent.temperature=-1.0 is invalid; valid range: \(0,"),
         ("agent=icm agent.icm_scale=nan", r"agent.icm_scale=nan is invalid; valid range"),
-        ("agent=apt agent.knn_avg=1", r"agent.knn_avg=1 is invalid; valid values: true, false"),
+        ("agent=apt agent.knn_avg=maybe", r"agent.knn_avg=.maybe. is invalid; valid values: true"),
         ("agent=proto agent.predictor_target_tau=2", r"valid range: \(0, 1\]"),
     ],
 )

@@ -57,6 +57,12 @@ OmegaConf.register_new_resolver(
 _LOCK = threading.RLock()
 
 
+def is_group(key: str) -> bool:
+    """Whether an override's key names a config group (`agent=rnd`, `sr=on`, `+experiment=…`)
+    rather than a value: a group of the schema's ConfigStore or a directory of configs."""
+    return "/" in key or key in schema.GROUPS or (Path(CONFIG_PATH) / key).is_dir()
+
+
 @contextmanager
 def hydra_context() -> Iterator[None]:
     """Hydra initialised on selfref's configs, for several `compose` calls in a row."""
@@ -73,7 +79,9 @@ def _override_error(exc: BaseException, context: str) -> ConfigError:
         given = re.search(r"Error merging override (\S.*)$", str(exc).strip().splitlines()[0])
         if given:  # the whole value as given (snapshots=[a], not its first element)
             value = parse_overrides([given[1]])[0].value()
-        return ConfigError(f"{key}={value!r} is invalid; {schema.valid_values(key)}")
+        parent = getattr(cause, "object_type", None)  # agent.*: the method's config
+        agent = getattr(parent, "name", None) if isinstance(parent, type) else None
+        return ConfigError(f"{key}={value!r} is invalid; {schema.valid_values(key, agent)}")
     lines = str(exc).strip().splitlines()
     hint = f" {lines[1]}" if len(lines) > 1 and lines[1].startswith("To append") else ""
     return ConfigError(f"{context}: {first_line(exc)}{hint}")

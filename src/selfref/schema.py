@@ -6,8 +6,8 @@ select the config groups (`agent`, `sr`) and Hydra's settings; `sr/on.yaml` and 
 start from `SRConfig` and set `enabled`. OmegaConf checks each value's type as it is merged (an
 override included); `check` and `SRConfig.validate` check the ranges and choices the field
 metadata declares. Both report one line naming the value and what is valid (`config.compose`
-turns OmegaConf's errors into that line). The agent group is still checked by its owner
-(`agents.check_method_settings`, against each method's constructor).
+turns OmegaConf's errors into that line). Each method's own settings are a `MethodConfig` in
+the `agent` group (`agent=rnd` selects `RNDConfig`); its constructor takes that config.
 
 This module imports no torch: a bad value costs a second, not the training stack's import.
 """
@@ -318,17 +318,247 @@ class SRConfig:
         return asdict(self)
 
 
+# -------------------------------------------------------------- the methods (agent=<name>)
+def real(default: float) -> Any:
+    """Any finite real number (a scale or a coefficient)."""
+    return interval(default, -math.inf, math.inf, False, False)
+
+
+def positive(default: float) -> Any:
+    return interval(default, 0.0, math.inf, False, False)
+
+
+REPRESENTATIONS = ("icm", "state")
+TASK_SOLVERS = ("normal", "lstsq")
+KNN_STATS = ("var", "std", "mean")
+CPC_LOSSES = ("infonce", "cic")
+KNN_SOURCES = ("obs", "next_obs")
+#: Finetuning skill choices: the first is a fixed skill, the others search over candidates.
+CIC_SEARCHES = ("none", "grid")
+MOSS_SEARCHES = ("constant", "grid", "random")
+SKILL_MODES = ("sign", "half")
+
+
+@dataclass
+class MethodConfig:
+    """A URL method's own hyperparameters (`agent=<name>`; the DDPG ones are `DDPGConfig`).
+    A method's constructor takes its config, or keyword overrides of its defaults."""
+
+    name: str = "ddpg"
+
+    def validate(self) -> None:
+        """The declared ranges and choices, as `agent.<key>`."""
+        for key, rule in _rules(type(self)).items():
+            _check_value(f"agent.{key}", getattr(self, key), rule)
+
+
+@dataclass
+class ICMConfig(MethodConfig):
+    """ICM (Pathak et al., 2017); its models share the backbone's hidden size."""
+
+    name: str = "icm"
+    lr: float = positive(1.0e-4)
+    icm_scale: float = real(1.0)
+    #: true: URLB's second pass (the reward by the just-updated networks).
+    reward_after_update: bool = False
+
+
+@dataclass
+class DisagreementConfig(MethodConfig):
+    """Disagreement (Pathak et al., 2019): an ensemble of forward models."""
+
+    name: str = "disagreement"
+    lr: float = positive(1.0e-4)
+    num_models: int = at_least(2, 5)
+    reward_after_update: bool = False  # true: URLB's second pass
+
+
+@dataclass
+class RNDConfig(MethodConfig):
+    """RND (Burda et al., 2018)."""
+
+    name: str = "rnd"
+    rep_dim: int = at_least(1, 512)
+    lr: float = positive(1.0e-4)
+    scale: float = real(1.0)
+    clip_val: float = positive(5.0)  # the standardised states are clipped at ±clip_val
+    #: true: URLB's second forward pass (the reward from the just-updated predictor).
+    reward_after_update: bool = False
+
+
+@dataclass
+class APTConfig(MethodConfig):
+    """APT (Liu & Abbeel, 2021), as URLB's icm_apt (or ind_apt: representation=state)."""
+
+    name: str = "apt"
+    #: icm: a learned φ (URLB's icm_apt); state: the raw state (URLB's ind_apt).
+    representation: str = one_of("icm", *REPRESENTATIONS)
+    rep_dim: int = at_least(1, 512)
+    lr: float = positive(1.0e-4)
+    knn_k: int = at_least(1, 12)
+    knn_avg: bool = True
+    knn_clip: float = interval(0.0, 0.0, math.inf, True, False)
+    knn_rms: bool = False  # URLB's icm_apt: no running-mean division
+
+
+@dataclass
+class ProtoConfig(MethodConfig):
+    """ProtoRL (Yarats et al., 2021); URLB's key names (no encoder for states, so no
+    encoder_target_tau). Its networks are sized by pred_dim and proj_dim only."""
+
+    name: str = "proto"
+    pred_dim: int = at_least(1, 128)
+    proj_dim: int = at_least(1, 512)
+    num_protos: int = at_least(1, 512)
+    tau: float = positive(0.1)
+    topk: int = at_least(1, 3)
+    queue_size: int = at_least(1, 2048)
+    predictor_target_tau: float = interval(0.05, 0.0, 1.0, False, True)
+    sinkhorn_iters: int = at_least(1, 3)
+    lr: float = positive(1.0e-4)
+
+    def validate(self) -> None:
+        super().validate()
+        if not self.topk <= self.num_protos <= self.queue_size:
+            raise ConfigError(
+                f"proto needs topk <= num_protos <= queue_size, got {self.topk}, "
+                f"{self.num_protos}, {self.queue_size}"
+            )
+
+
+@dataclass
+class DIAYNConfig(MethodConfig):
+    """DIAYN (Eysenbach et al., 2018)."""
+
+    name: str = "diayn"
+    skill_dim: int = at_least(1, 16)  # one-hot skills, uniform prior
+    #: A new skill every so many steps (also in finetuning, as URLB).
+    update_skill_every_step: int = at_least(1, 50)
+    diayn_scale: float = real(1.0)
+    lr: float = positive(1.0e-4)  # the discriminator's (URLB uses the backbone's lr)
+    reward_after_update: bool = False  # true: URLB's second pass
+
+
+@dataclass
+class SMMConfig(MethodConfig):
+    """SMM (Lee et al., 2019)."""
+
+    name: str = "smm"
+    skill_dim: int = at_least(1, 4)  # one-hot skills, one per episode
+    sp_lr: float = positive(1.0e-3)  # the skill discriminator d(z|s)
+    vae_lr: float = positive(1.0e-2)  # the density model q(s|z)
+    vae_beta: float = interval(0.5, 0.0, math.inf, True, False)  # the VAE's KL weight
+    vae_hidden_dim: int = at_least(1, 150)
+    code_dim: int = at_least(1, 128)
+    state_ent_coef: float = real(1.0)  # · reconstruction error (≈ −log q(s|z))
+    latent_ent_coef: float = real(1.0)  # · log|Z|
+    #: · the discriminator's cross-entropy (URLB's sign; the paper's is −1).
+    latent_cond_ent_coef: float = real(1.0)
+
+
+@dataclass
+class APSConfig(MethodConfig):
+    """APS (Liu & Abbeel, 2021), URLB's aps.yaml."""
+
+    name: str = "aps"
+    sf_dim: int = at_least(1, 10)  # successor-feature / task dimension (= skill_dim)
+    update_task_every_step: int = at_least(1, 5)  # pretraining: a new random unit w
+    lr: float = positive(1.0e-4)
+    knn_k: int = at_least(1, 12)
+    knn_avg: bool = True
+    knn_rms: bool = True  # kNN distances / their running mean (URLB's PBE)
+    knn_clip: float = real(1.0e-4)  # < 0: no clip, as URLB's PBE (equal to 0: distances >= 0)
+    #: The reward on φ re-encoded after this step's update, as URLB (false: the loss's pass).
+    reward_after_update: bool = True
+    #: Finetuning: the transitions after the seed frames that w is fitted on.
+    num_init_steps: int = at_least(1, 4096)
+    #: Finetuning w: normal equations in float64 (repeatable) | lstsq (URLB: float32 lstsq,
+    #: which MKL rounds differently per process).
+    task_solver: str = one_of("normal", *TASK_SOLVERS)
+
+
+@dataclass
+class CICConfig(MethodConfig):
+    """CIC (Laskin et al., 2022): its cic.yaml and APTArgs."""
+
+    name: str = "cic"
+    skill_dim: int = at_least(1, 64)
+    update_skill_every_step: int = at_least(1, 50)
+    temperature: float = positive(0.5)
+    lr: float = positive(1.0e-4)
+    project_skill: bool = True
+    knn_k: int = at_least(1, 16)
+    knn_avg: bool = True
+    knn_rms: bool = True
+    knn_clip: float = interval(5.0e-4, 0.0, math.inf, True, False)
+    #: kNN distances / the running variance, as CIC's RMS (its `moving_std`) | std | mean
+    #: (URLB's PBE).
+    knn_rms_stat: str = one_of("var", *KNN_STATS)
+    #: The reward on φ re-encoded after this step's update, as CIC's code (false: the loss's).
+    reward_after_update: bool = True
+    #: cic (CIC's code: −log(pos / (Σ exp − e^{1/T}))) | infonce (the standard cross-entropy).
+    cpc_loss: str = one_of("cic", *CPC_LOSSES)
+    #: Finetuning: none (a fixed skill 0.5, CIC's code) | grid (one episode per candidate).
+    skill_search: str = one_of("none", *CIC_SEARCHES)
+    search_size: int = at_least(1, 4)  # grid candidates (4 × 1000 steps = the seed frames)
+
+
+@dataclass
+class MOSSConfig(CICConfig):
+    """MOSS (Zhao et al., 2022): CIC's settings, MOSS's defaults, and the mode logic."""
+
+    name: str = "moss"
+    skill_dim: int = at_least(1, 64)  # MOSS's README runs (its conf default: 32)
+    knn_rms_stat: str = one_of("var", *KNN_STATS)  # by the running variance (MOSS's `std`)
+    minus_mean: bool = True  # (d − running mean) / statistic, as MOSS's `minus_mean`
+    #: The kNN from φ(s) to the batch's φ(s′), as MOSS's code | next_obs (CIC: φ(s′) to φ(s′)).
+    knn_source: str = one_of("obs", *KNN_SOURCES)
+    #: The reward with the pre-update state net, as MOSS's code | true (CIC's code).
+    reward_after_update: bool = False
+    #: Finetuning: constant (0.5·1, MOSS's README runs) | grid | random (one episode each).
+    skill_search: str = one_of("constant", *MOSS_SEARCHES)
+    #: How the mode is encoded: sign (control = −skill, the README runs) | half.
+    skill_mode: str = one_of("sign", *SKILL_MODES)
+    #: The episode is cut into parts alternating explore / control.
+    partitions: float = positive(2.0)
+
+
+#: `agent=<name>`: each method's settings (`ddpg`: none, it has no URL method).
+METHOD_CONFIGS: dict[str, type[MethodConfig]] = {
+    cls().name: cls
+    for cls in (
+        MethodConfig,
+        ICMConfig,
+        DisagreementConfig,
+        RNDConfig,
+        APTConfig,
+        ProtoConfig,
+        DIAYNConfig,
+        SMMConfig,
+        APSConfig,
+        CICConfig,
+        MOSSConfig,
+    )
+}
+
+
 #: The schema each primary config starts from (its defaults list's first entry).
 SCHEMAS = {"pretrain": PretrainConfig, "finetune": FinetuneConfig}
 
 
+#: The config groups whose options are (or start from) dataclasses here.
+GROUPS = ("agent", "sr")
+
+
 def register() -> None:
-    """Put the schemas in Hydra's ConfigStore: `<phase>_schema`, and `sr/schema` (which
-    sr/on.yaml and sr/off.yaml start from)."""
+    """Put the schemas in Hydra's ConfigStore: `<phase>_schema`, `sr/schema` (which
+    sr/on.yaml and sr/off.yaml start from) and each method's settings as `agent/<name>`."""
     store = ConfigStore.instance()
     for phase, node in SCHEMAS.items():
         store.store(name=f"{phase}_schema", node=node)
     store.store(group="sr", name="schema", node=SRConfig)
+    for name, method in METHOD_CONFIGS.items():
+        store.store(group="agent", name=name, node=method)
 
 
 register()
@@ -353,9 +583,14 @@ for _cls in SCHEMAS.values():
 RULES.update(_rules(SRConfig, "sr."))
 
 
-def valid_values(key: str) -> str:
-    """What `key` accepts, as the one-line errors say it."""
-    rule = RULES.get(key, {})
+def valid_values(key: str, agent: str | None = None) -> str:
+    """What `key` accepts, as the one-line errors say it (an `agent.<key>`: of that method)."""
+    if agent in METHOD_CONFIGS and key.startswith("agent."):
+        return _valid_text(_rules(METHOD_CONFIGS[agent]).get(key.removeprefix("agent."), {}))
+    return _valid_text(RULES.get(key, {}))
+
+
+def _valid_text(rule: dict[str, Any]) -> str:
     if "valid" in rule:
         return str(rule["valid"])
     if "low" in rule:
@@ -382,23 +617,44 @@ def _check_value(key: str, value: Any, rule: dict[str, Any]) -> None:
     if "low" in rule or kind == "int":
         low = rule.get("low", -math.inf)
         if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise ConfigError(f"{key}={value!r} is invalid; {valid_values(key)}")
+            raise ConfigError(f"{key}={value!r} is invalid; {_valid_text(rule)}")
     elif "interval" in rule:
         check_range(key, value, *rule["interval"])
     elif "choices" in rule:
         if value not in rule["choices"]:
-            raise ConfigError(f"unknown {key} {value!r}; {valid_values(key)}")
+            raise ConfigError(f"unknown {key} {value!r}; {_valid_text(rule)}")
     elif kind == "bool" and not isinstance(value, bool):
-        raise ConfigError(f"{key}={value!r} is invalid; {valid_values(key)}")
+        raise ConfigError(f"{key}={value!r} is invalid; {_valid_text(rule)}")
 
 
 def check(cfg: DictConfig) -> None:
     """The declared ranges and choices of a composed config (types were checked on merge; a
     config loaded from a run's config.yaml gets its types checked here too). The sr group is
-    checked by `SRConfig.validate` where it is built."""
+    checked by `SRConfig.validate` where it is built, the agent group by its method's config."""
     for key, rule in RULES.items():
         if key.startswith("sr."):
             continue
         if OmegaConf.select(cfg, key, default=MISSING) is MISSING:
             continue  # the other phase's setting, or one an old config.yaml lacks
         _check_value(key, OmegaConf.select(cfg, key), rule)
+    method_config(cfg.agent)
+
+
+def method_config(agent: Any) -> MethodConfig:
+    """The agent group as its method's config, checked: unknown keys (an old config.yaml's,
+    or a typo) and values out of range are one line."""
+    settings = OmegaConf.to_container(agent) if OmegaConf.is_config(agent) else dict(agent)
+    name = settings.pop("name", None)  # type: ignore[union-attr]
+    if name not in METHOD_CONFIGS:
+        valid = ", ".join(METHOD_CONFIGS)
+        raise ConfigError(f"unknown agent {name!r}; valid choices: {valid}")
+    cls = METHOD_CONFIGS[name]
+    known = {f.name for f in fields(cls)} - {"name"}
+    unknown = sorted(set(settings) - known)  # type: ignore[arg-type]
+    if unknown:
+        raise ConfigError(
+            f"unknown agent.{unknown[0]} for agent={name}; valid keys: {', '.join(sorted(known))}"
+        )
+    cfg = cls(**settings)  # type: ignore[arg-type]
+    cfg.validate()
+    return cfg

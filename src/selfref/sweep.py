@@ -52,6 +52,7 @@ from selfref.config import (
     apply_values,
     expand_sweep,
     hydra_context,
+    is_group,
     parse_overrides,
     validate_overrides,
 )
@@ -284,10 +285,6 @@ class _Composer:
         self._cache: dict[tuple[str, tuple[str, ...]], DictConfig] = {}  # as composed
         self._work: dict[tuple[str, tuple[str, ...]], DictConfig] = {}  # overridden in place
 
-    @staticmethod
-    def _is_group(key: str) -> bool:
-        return "/" in key or (Path(CONFIG_PATH) / key).is_dir()
-
     def _parse(self, item: str) -> Override:
         if item not in self._parsed:  # the grammar is slow; a grid repeats few distinct items
             (self._parsed[item],) = parse_overrides([item])
@@ -295,11 +292,11 @@ class _Composer:
 
     def __call__(self, phase: str, overrides: Sequence[str]) -> DictConfig:
         parsed = [self._parse(item) for item in overrides]
-        groups = tuple(o.input_line or "" for o in parsed if self._is_group(o.key_or_group))
+        groups = tuple(o.input_line or "" for o in parsed if is_group(o.key_or_group))
         values = [
             o
             for o in parsed
-            if not self._is_group(o.key_or_group) and not o.key_or_group.startswith("hydra.")
+            if not is_group(o.key_or_group) and not o.key_or_group.startswith("hydra.")
         ]
         key = (phase, groups)
         if key not in self._cache:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -22,7 +20,8 @@ from selfref.agents.moss import MOSS
 from selfref.agents.proto import ProtoRL
 from selfref.agents.rnd import RND
 from selfref.agents.smm import SMM
-from selfref.errors import ConfigError, check_range
+from selfref.errors import ConfigError
+from selfref.schema import method_config
 
 #: In the paper's order: knowledge-based, data-based, competence-based.
 _ORDER: tuple[type[URLMethod], ...] = (
@@ -48,43 +47,6 @@ def check_agent(name: str, pretrain: bool = False) -> None:
         raise ConfigError(f"unknown agent {name!r}{hint}; valid choices: {', '.join(valid)}")
 
 
-#: Real-valued method settings with a range narrower than "finite": (low, high, low included,
-#: high included). The others (scales, coefficients) may be any finite number.
-FLOAT_RANGES: dict[str, tuple[float, float, bool, bool]] = {
-    "lr": (0.0, math.inf, False, False),
-    "sp_lr": (0.0, math.inf, False, False),
-    "vae_lr": (0.0, math.inf, False, False),
-    "temperature": (0.0, math.inf, False, False),
-    "tau": (0.0, math.inf, False, False),
-    "predictor_target_tau": (0.0, 1.0, False, True),
-    "knn_clip": (0.0, math.inf, True, False),
-    "clip_val": (0.0, math.inf, False, False),
-    "vae_beta": (0.0, math.inf, True, False),
-    "partitions": (0.0, math.inf, False, False),
-}
-
-
-def check_method_settings(name: str, kwargs: dict[str, Any]) -> None:
-    """Refuse a method setting of the wrong type or range in one line, by the constructor's
-    annotation: a switch is true/false (not read by its truthiness), every integer setting is a
-    size or a count (>= 1), a real one finite and within `FLOAT_RANGES`."""
-    if name not in METHODS:
-        return
-    params = inspect.signature(METHODS[name].__init__).parameters
-    for key, value in kwargs.items():
-        param = params.get(key)
-        kind = None if param is None else param.annotation
-        is_bool = isinstance(value, bool)
-        if kind in (bool, "bool") and not is_bool:
-            raise ConfigError(f"agent.{key}={value!r} is invalid; valid values: true, false")
-        if kind in (int, "int") and (not isinstance(value, int) or is_bool or value < 1):
-            raise ConfigError(f"agent.{key}={value!r} is invalid; valid values: integers >= 1")
-        if kind in (float, "float"):
-            check_range(
-                f"agent.{key}", value, *FLOAT_RANGES.get(key, (-math.inf, math.inf, False, False))
-            )
-
-
 def make_agent(
     name: str,
     obs_dim: int,
@@ -95,14 +57,15 @@ def make_agent(
     num_expl_steps: int,
     extra: Callable[[int], ExtraInput] | None = None,
 ) -> DDPG:
-    """DDPG with the named method plugged in. `method_kwargs` are the agent yaml's own keys;
-    `extra` builds an add-on's extra input given the method's skill width (Self-Reference:
+    """DDPG with the named method plugged in. `method_kwargs` are the method's own settings
+    (the agent group's keys but `name`: `selfref.schema.MethodConfig`); `extra` builds an
+    add-on's extra input given the method's skill width (Self-Reference:
     `selfref.sr.make_agent`)."""
     check_agent(name)
     method = None
     if name != "ddpg":
-        check_method_settings(name, method_kwargs)
-        method = METHODS[name](obs_dim, action_dim, hidden_dim=ddpg["hidden_dim"], **method_kwargs)
+        cfg = method_config({"name": name, **method_kwargs})
+        method = METHODS[name](obs_dim, action_dim, hidden_dim=ddpg["hidden_dim"], cfg=cfg)
     return DDPG(
         obs_dim,
         action_dim,

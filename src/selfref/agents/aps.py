@@ -16,17 +16,17 @@ n-step reward on φ(state), `lstsq` args swapped).
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from selfref.agents.base import Meta, RunningMeanStd, URLMethod
+from selfref.agents.base import Meta, RunningMeanStd, URLMethod, settings
 from selfref.agents.knn import particle_entropy_reward
-from selfref.errors import ConfigError
 from selfref.replay import Batch, ReplayBuffer
+from selfref.schema import APSConfig
 from selfref.utils import make_adam, mlp, weight_init
 
 if TYPE_CHECKING:
@@ -39,7 +39,6 @@ def random_unit_vector(dim: int) -> np.ndarray:
 
 
 #: How the finetuning task vector is solved for (`APS.fit_task`).
-TASK_SOLVERS = ("normal", "lstsq")
 
 
 class APS(URLMethod):
@@ -55,33 +54,22 @@ class APS(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        sf_dim: int = 10,
-        update_task_every_step: int = 5,
-        lr: float = 1e-4,
-        knn_k: int = 12,
-        knn_avg: bool = True,
-        knn_rms: bool = True,
-        knn_clip: float = 1e-4,
-        reward_after_update: bool = True,
-        num_init_steps: int = 4096,
-        task_solver: str = "normal",
+        cfg: APSConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        if task_solver not in TASK_SOLVERS:
-            raise ConfigError(
-                f"agent.task_solver={task_solver!r} is invalid; valid choices: "
-                + ", ".join(TASK_SOLVERS)
-            )
-        self.task_solver = task_solver
-        self.skill_dim, self.update_task_every_step = sf_dim, update_task_every_step
-        self.knn_k, self.knn_avg, self.knn_clip = knn_k, knn_avg, knn_clip
-        self.reward_after_update = reward_after_update
-        self.num_init_steps, self.num_seed_steps = num_init_steps, 0
-        self.phi = mlp(obs_dim, hidden_dim, sf_dim).apply(weight_init)
-        self.rms: RunningMeanStd | None = RunningMeanStd((1,)) if knn_rms else None
-        self.opt = make_adam(self.phi.parameters(), lr)
+        cfg = settings(APSConfig, cfg, overrides)
+        self.cfg: APSConfig = cfg
+        self.task_solver = cfg.task_solver
+        self.skill_dim, self.update_task_every_step = cfg.sf_dim, cfg.update_task_every_step
+        self.knn_k, self.knn_avg, self.knn_clip = cfg.knn_k, cfg.knn_avg, cfg.knn_clip
+        self.reward_after_update = cfg.reward_after_update
+        self.num_init_steps, self.num_seed_steps = cfg.num_init_steps, 0
+        self.phi = mlp(obs_dim, hidden_dim, cfg.sf_dim).apply(weight_init)
+        self.rms: RunningMeanStd | None = RunningMeanStd((1,)) if cfg.knn_rms else None
+        self.opt = make_adam(self.phi.parameters(), cfg.lr)
         # Finetuning state, as buffers so that a checkpoint restores it.
-        self.register_buffer("task", torch.zeros(sf_dim))  # the regressed w
+        self.register_buffer("task", torch.zeros(cfg.sf_dim))  # the regressed w
         self.register_buffer("fitted", torch.tensor(False))
         self.register_buffer("start_row", torch.tensor(-1))  # first post-seed transition's row
 

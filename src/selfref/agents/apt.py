@@ -17,16 +17,16 @@ defaults are `icm_apt`'s (k 12, average, clip 0, no running mean).
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 
-from selfref.agents.base import RunningMeanStd, URLMethod
+from selfref.agents.base import RunningMeanStd, URLMethod, settings
 from selfref.agents.knn import particle_entropy_reward
-from selfref.errors import ConfigError
 from selfref.replay import Batch
+from selfref.schema import APTConfig
 from selfref.utils import make_adam, weight_init
-
-REPRESENTATIONS = ("icm", "state")
 
 
 class APT(URLMethod):
@@ -38,41 +38,33 @@ class APT(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        representation: str = "icm",
-        rep_dim: int = 512,
-        lr: float = 1e-4,
-        knn_k: int = 12,
-        knn_avg: bool = True,
-        knn_clip: float = 0.0,
-        knn_rms: bool = False,
+        cfg: APTConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        if representation not in REPRESENTATIONS:
-            raise ConfigError(
-                f"agent.representation={representation!r} is invalid; "
-                f"valid choices: {', '.join(REPRESENTATIONS)}"
-            )
-        self.representation = representation
-        self.knn_k, self.knn_avg, self.knn_clip = knn_k, knn_avg, knn_clip
-        self.knn_rms: RunningMeanStd | None = RunningMeanStd((1,)) if knn_rms else None
+        cfg = settings(APTConfig, cfg, overrides)
+        self.cfg: APTConfig = cfg
+        self.representation = cfg.representation
+        self.knn_k, self.knn_avg, self.knn_clip = cfg.knn_k, cfg.knn_avg, cfg.knn_clip
+        self.knn_rms: RunningMeanStd | None = RunningMeanStd((1,)) if cfg.knn_rms else None
         self.opt: torch.optim.Optimizer | None = None
-        if representation == "icm":
+        if cfg.representation == "icm":
             self.trunk = nn.Sequential(
-                nn.Linear(obs_dim, rep_dim), nn.LayerNorm(rep_dim), nn.Tanh()
+                nn.Linear(obs_dim, cfg.rep_dim), nn.LayerNorm(cfg.rep_dim), nn.Tanh()
             )
             self.forward_net = nn.Sequential(
-                nn.Linear(rep_dim + action_dim, hidden_dim),
+                nn.Linear(cfg.rep_dim + action_dim, hidden_dim),
                 nn.ReLU(),
-                nn.Linear(hidden_dim, rep_dim),
+                nn.Linear(hidden_dim, cfg.rep_dim),
             )
             self.inverse_net = nn.Sequential(
-                nn.Linear(2 * rep_dim, hidden_dim),
+                nn.Linear(2 * cfg.rep_dim, hidden_dim),
                 nn.ReLU(),
                 nn.Linear(hidden_dim, action_dim),
                 nn.Tanh(),
             )
             self.apply(weight_init)
-            self.opt = make_adam(self.parameters(), lr)
+            self.opt = make_adam(self.parameters(), cfg.lr)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"icm": self.opt} if self.opt is not None else {}

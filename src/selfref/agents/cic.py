@@ -15,27 +15,21 @@ tried one episode each, keeping the best return.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from selfref.agents.base import Meta, RunningMeanStd, URLMethod
+from selfref.agents.base import Meta, RunningMeanStd, URLMethod, settings
 from selfref.agents.knn import knn_distances
-from selfref.errors import ConfigError
 from selfref.replay import Batch
+from selfref.schema import CIC_SEARCHES, CICConfig
 from selfref.utils import make_adam, mlp, weight_init
 
 if TYPE_CHECKING:
     from selfref.envs import TimeStep
-
-#: What the kNN distances are divided by: the running variance (CIC's and MOSS's code), its square
-#: root, or the running mean (URLB's `PBE`).
-KNN_STATS = ("var", "std", "mean")
-#: The contrastive loss: InfoNCE cross-entropy, or CIC's code's form (`compute_cpc_loss`).
-CPC_LOSSES = ("infonce", "cic")
 
 
 def cpc_loss(query: Tensor, key: Tensor, temperature: float) -> tuple[Tensor, Tensor]:
@@ -59,7 +53,7 @@ class CIC(URLMethod):
     name = "cic"
     needs_reference = True
     #: Finetuning skill choices: a fixed skill (the first entry) or a search over candidates.
-    SEARCHES: ClassVar[tuple[str, ...]] = ("none", "grid")
+    SEARCHES: ClassVar[tuple[str, ...]] = CIC_SEARCHES
     #: CIC's `RMS` uses `torch.var` (Bessel-corrected) for a batch's variance; MOSS's
     #: `running_stats` uses `jnp.var` (population).
     RMS_UNBIASED: ClassVar[bool] = True
@@ -78,53 +72,34 @@ class CIC(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        skill_dim: int = 64,
-        update_skill_every_step: int = 50,
-        temperature: float = 0.5,
-        lr: float = 1e-4,
-        project_skill: bool = True,
-        knn_k: int = 16,
-        knn_avg: bool = True,
-        knn_rms: bool = True,
-        knn_clip: float = 5e-4,
-        knn_rms_stat: str = "var",
-        reward_after_update: bool = True,
-        cpc_loss: str = "cic",
-        skill_search: str = "none",
-        search_size: int = 4,
+        cfg: CICConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        for key, value, valid in (
-            ("skill_search", skill_search, self.SEARCHES),
-            ("knn_rms_stat", knn_rms_stat, KNN_STATS),
-            ("cpc_loss", cpc_loss, CPC_LOSSES),
-        ):
-            if value not in valid:
-                raise ConfigError(f"unknown {key} {value!r}; valid choices: {', '.join(valid)}")
-        if search_size < 1:
-            raise ConfigError(f"search_size must be >= 1, got {search_size}")
-        if knn_k < 1:
-            raise ConfigError(f"knn_k must be >= 1, got {knn_k}")
-        self.skill_dim, self.temperature = skill_dim, temperature
-        self.update_skill_every_step = update_skill_every_step
-        self.knn_k, self.knn_avg, self.knn_clip = knn_k, knn_avg, knn_clip
-        self.knn_rms_stat, self.reward_after_update = knn_rms_stat, reward_after_update
-        self.cpc_form = cpc_loss
-        self.skill_search, self.search_size = skill_search, search_size
-        self.state_net = mlp(obs_dim, hidden_dim, skill_dim)
-        self.pred_net = mlp(2 * skill_dim, hidden_dim, skill_dim)
+        cfg = settings(CICConfig, cfg, overrides)
+        self.cfg: CICConfig = cfg
+        self.skill_dim, self.temperature = cfg.skill_dim, cfg.temperature
+        self.update_skill_every_step = cfg.update_skill_every_step
+        self.knn_k, self.knn_avg, self.knn_clip = cfg.knn_k, cfg.knn_avg, cfg.knn_clip
+        self.knn_rms_stat, self.reward_after_update = cfg.knn_rms_stat, cfg.reward_after_update
+        self.cpc_form = cfg.cpc_loss
+        self.skill_search, self.search_size = cfg.skill_search, cfg.search_size
+        self.state_net = mlp(obs_dim, hidden_dim, cfg.skill_dim)
+        self.pred_net = mlp(2 * cfg.skill_dim, hidden_dim, cfg.skill_dim)
         self.skill_net = (
-            mlp(skill_dim, hidden_dim, skill_dim) if project_skill else torch.nn.Identity()
+            mlp(cfg.skill_dim, hidden_dim, cfg.skill_dim)
+            if cfg.project_skill
+            else torch.nn.Identity()
         )
         self.apply(weight_init)
         self.rms: RunningMeanStd | None = (
-            RunningMeanStd((1,), unbiased=self.RMS_UNBIASED) if knn_rms else None
+            RunningMeanStd((1,), unbiased=self.RMS_UNBIASED) if cfg.knn_rms else None
         )
-        self.opt = make_adam(self.parameters(), lr)
+        self.opt = make_adam(self.parameters(), cfg.lr)
         # Skill-search state (finetuning), as buffers so that a checkpoint restores it.
         self.register_buffer("search_tried", torch.tensor(0))
         self.register_buffer("best_return", torch.tensor(-float("inf")))
-        self.register_buffer("best_skill", torch.zeros(skill_dim))
+        self.register_buffer("best_skill", torch.zeros(cfg.skill_dim))
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"cic": self.opt}

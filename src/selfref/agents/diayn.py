@@ -9,15 +9,16 @@ in URLB's code) in finetuning too; evaluation uses one random skill per evaluati
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from selfref.agents.base import Meta, URLMethod
+from selfref.agents.base import Meta, URLMethod, settings
 from selfref.replay import Batch
+from selfref.schema import DIAYNConfig
 from selfref.utils import make_adam, mlp, weight_init
 
 if TYPE_CHECKING:
@@ -39,20 +40,19 @@ class DIAYN(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        skill_dim: int = 16,
-        update_skill_every_step: int = 50,
-        diayn_scale: float = 1.0,
-        lr: float = 1e-4,
-        reward_after_update: bool = False,
+        cfg: DIAYNConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        self.reward_after_update = reward_after_update
-        self.skill_dim = skill_dim
-        self.update_skill_every_step = update_skill_every_step
-        self.diayn_scale = diayn_scale
-        self.discriminator = mlp(obs_dim, hidden_dim, skill_dim)
+        cfg = settings(DIAYNConfig, cfg, overrides)
+        self.cfg: DIAYNConfig = cfg
+        self.reward_after_update = cfg.reward_after_update
+        self.skill_dim = cfg.skill_dim
+        self.update_skill_every_step = cfg.update_skill_every_step
+        self.diayn_scale = cfg.diayn_scale
+        self.discriminator = mlp(obs_dim, hidden_dim, cfg.skill_dim)
         self.discriminator.apply(weight_init)
-        self.opt = make_adam(self.discriminator.parameters(), lr)
+        self.opt = make_adam(self.discriminator.parameters(), cfg.lr)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"discriminator": self.opt}

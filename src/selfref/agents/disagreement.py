@@ -10,13 +10,15 @@ the batch's `next_obs` (n = 3 steps later) and the variance is the unbiased one 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from selfref.agents.base import URLMethod
+from selfref.agents.base import URLMethod, settings
 from selfref.replay import Batch
+from selfref.schema import DisagreementConfig
 from selfref.utils import make_adam
 
 
@@ -49,16 +51,15 @@ class Disagreement(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        lr: float = 1e-4,
-        reward_after_update: bool = False,
-        num_models: int = 5,
+        cfg: DisagreementConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        self.reward_after_update = reward_after_update
-        if num_models < 2:
-            raise ValueError(f"num_models={num_models}: disagreement needs at least 2 models")
-        self.ensemble = ForwardEnsemble(obs_dim + action_dim, hidden_dim, obs_dim, num_models)
-        self.opt = make_adam(self.ensemble.parameters(), lr)
+        cfg = settings(DisagreementConfig, cfg, overrides)
+        self.cfg: DisagreementConfig = cfg
+        self.reward_after_update = cfg.reward_after_update
+        self.ensemble = ForwardEnsemble(obs_dim + action_dim, hidden_dim, obs_dim, cfg.num_models)
+        self.opt = make_adam(self.ensemble.parameters(), cfg.lr)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"ensemble": self.opt}

@@ -10,11 +10,14 @@ encoder); it is kept, as URLB trains it, and its error is logged as a diagnostic
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 
-from selfref.agents.base import URLMethod
+from selfref.agents.base import URLMethod, settings
 from selfref.replay import Batch
+from selfref.schema import ICMConfig
 from selfref.utils import make_adam, weight_init
 
 
@@ -26,13 +29,14 @@ class ICM(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        lr: float = 1e-4,
-        reward_after_update: bool = False,
-        icm_scale: float = 1.0,
+        cfg: ICMConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        self.reward_after_update = reward_after_update
-        self.icm_scale = icm_scale
+        cfg = settings(ICMConfig, cfg, overrides)
+        self.cfg: ICMConfig = cfg
+        self.reward_after_update = cfg.reward_after_update
+        self.icm_scale = cfg.icm_scale
         # URLB's shapes: one hidden ReLU layer each; the inverse model ends in tanh (actions in ±1).
         self.forward_net = nn.Sequential(
             nn.Linear(obs_dim + action_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, obs_dim)
@@ -44,7 +48,7 @@ class ICM(URLMethod):
             nn.Tanh(),
         )
         self.apply(weight_init)
-        self.opt = make_adam(self.parameters(), lr)
+        self.opt = make_adam(self.parameters(), cfg.lr)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"icm": self.opt}

@@ -27,21 +27,18 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from selfref.agents.base import Meta
+from selfref.agents.base import Meta, settings
 from selfref.agents.cic import CIC
-from selfref.errors import ConfigError
 from selfref.replay import Batch
+from selfref.schema import MOSS_SEARCHES, MOSSConfig
 
 if TYPE_CHECKING:
     from selfref.envs import TimeStep
 
-#: Which state's φ is compared with the batch's φ(s′): φ(s) (MOSS's code) or φ(s′) (CIC's).
-KNN_SOURCES = ("obs", "next_obs")
-
 
 class MOSS(CIC):
     name = "moss"
-    SEARCHES: ClassVar[tuple[str, ...]] = ("constant", "grid", "random")
+    SEARCHES: ClassVar[tuple[str, ...]] = MOSS_SEARCHES
     #: MOSS's `running_stats` uses `jnp.var` (population variance) for a batch.
     RMS_UNBIASED: ClassVar[bool] = False
 
@@ -52,52 +49,14 @@ class MOSS(CIC):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        skill_dim: int = 64,
-        update_skill_every_step: int = 50,
-        temperature: float = 0.5,
-        lr: float = 1e-4,
-        project_skill: bool = True,
-        knn_k: int = 16,
-        knn_avg: bool = True,
-        knn_rms: bool = True,
-        knn_clip: float = 5e-4,
-        knn_rms_stat: str = "var",
-        minus_mean: bool = True,
-        knn_source: str = "obs",
-        reward_after_update: bool = False,
-        cpc_loss: str = "cic",
-        skill_search: str = "constant",
-        search_size: int = 4,
-        skill_mode: str = "sign",
-        partitions: float = 2.0,
+        cfg: MOSSConfig | None = None,
+        **overrides: Any,
     ) -> None:
-        if skill_mode not in ("sign", "half"):
-            raise ConfigError(f"unknown skill_mode {skill_mode!r}; valid choices: sign, half")
-        if knn_source not in KNN_SOURCES:
-            raise ConfigError(
-                f"unknown knn_source {knn_source!r}; valid choices: {', '.join(KNN_SOURCES)}"
-            )
-        super().__init__(
-            obs_dim,
-            action_dim,
-            hidden_dim=hidden_dim,
-            skill_dim=skill_dim,
-            update_skill_every_step=update_skill_every_step,
-            temperature=temperature,
-            lr=lr,
-            project_skill=project_skill,
-            knn_k=knn_k,
-            knn_avg=knn_avg,
-            knn_rms=knn_rms,
-            knn_clip=knn_clip,
-            knn_rms_stat=knn_rms_stat,
-            reward_after_update=reward_after_update,
-            cpc_loss=cpc_loss,
-            skill_search=skill_search,
-            search_size=search_size,
-        )
-        self.minus_mean, self.knn_source = minus_mean, knn_source
-        self.skill_mode, self.partitions = skill_mode, partitions
+        cfg = settings(MOSSConfig, cfg, overrides)
+        super().__init__(obs_dim, action_dim, hidden_dim, cfg)
+        self.cfg: MOSSConfig = cfg
+        self.minus_mean, self.knn_source = cfg.minus_mean, cfg.knn_source
+        self.skill_mode, self.partitions = cfg.skill_mode, cfg.partitions
         self.register_buffer("episode_steps", torch.tensor(0))  # learnt episode length
         self._t = 0  # step within the current training episode
 

@@ -15,15 +15,16 @@ hold a candidate (URLB also measures against the still-zero rows during its firs
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from selfref.agents.base import URLMethod
+from selfref.agents.base import URLMethod, settings
 from selfref.agents.knn import knn_distances
-from selfref.errors import ConfigError
 from selfref.replay import Batch
+from selfref.schema import ProtoConfig
 from selfref.utils import make_adam, soft_update, weight_init
 
 
@@ -54,40 +55,32 @@ class ProtoRL(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        pred_dim: int = 128,
-        proj_dim: int = 512,
-        num_protos: int = 512,
-        tau: float = 0.1,
-        topk: int = 3,
-        queue_size: int = 2048,
-        predictor_target_tau: float = 0.05,
-        sinkhorn_iters: int = 3,
-        lr: float = 1e-4,
+        cfg: ProtoConfig | None = None,
+        **overrides: Any,
     ) -> None:
         """`hidden_dim` is accepted for the common interface but unused: URLB sizes ProtoRL's
         networks by `pred_dim` and `proj_dim` only."""
         super().__init__()
-        if not topk <= num_protos <= queue_size:
-            raise ConfigError(
-                f"proto needs topk <= num_protos <= queue_size, got {topk}, {num_protos}, "
-                f"{queue_size}"
-            )
-        self.tau, self.topk, self.sinkhorn_iters = tau, topk, sinkhorn_iters
-        self.predictor_target_tau = predictor_target_tau
-        self.predictor = nn.Linear(obs_dim, pred_dim)
+        cfg = settings(ProtoConfig, cfg, overrides)
+        self.cfg: ProtoConfig = cfg
+        self.tau, self.topk, self.sinkhorn_iters = cfg.tau, cfg.topk, cfg.sinkhorn_iters
+        self.predictor_target_tau = cfg.predictor_target_tau
+        self.predictor = nn.Linear(obs_dim, cfg.pred_dim)
         self.projector = nn.Sequential(
-            nn.Linear(pred_dim, proj_dim), nn.ReLU(), nn.Linear(proj_dim, pred_dim)
+            nn.Linear(cfg.pred_dim, cfg.proj_dim),
+            nn.ReLU(),
+            nn.Linear(cfg.proj_dim, cfg.pred_dim),
         )
-        self.protos = nn.Linear(pred_dim, num_protos, bias=False)
+        self.protos = nn.Linear(cfg.pred_dim, cfg.num_protos, bias=False)
         self.apply(weight_init)
         self.predictor_target = copy.deepcopy(self.predictor).requires_grad_(False)
         self.normalize_protos()
         # FIFO of candidate embeddings; buffers, so that checkpoints carry the queue.
-        self.register_buffer("queue", torch.zeros(queue_size, pred_dim))
+        self.register_buffer("queue", torch.zeros(cfg.queue_size, cfg.pred_dim))
         self.register_buffer("num_enqueued", torch.zeros((), dtype=torch.long))
         self.opt = make_adam(
             [*self.predictor.parameters(), *self.projector.parameters(), *self.protos.parameters()],
-            lr,
+            cfg.lr,
         )
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:

@@ -9,13 +9,15 @@ of states outside a replay batch (`compute_reward`) use the running statistics o
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from selfref.agents.base import RunningMeanStd, URLMethod
+from selfref.agents.base import RunningMeanStd, URLMethod, settings
 from selfref.replay import Batch
+from selfref.schema import RNDConfig
 from selfref.utils import make_adam, mlp, weight_init
 
 
@@ -27,25 +29,24 @@ class RND(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        rep_dim: int = 512,
-        lr: float = 1e-4,
-        scale: float = 1.0,
-        clip_val: float = 5.0,
-        reward_after_update: bool = False,
+        cfg: RNDConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        self.scale, self.clip_val = scale, clip_val
-        self.reward_after_update = reward_after_update
+        cfg = settings(RNDConfig, cfg, overrides)
+        self.cfg: RNDConfig = cfg
+        self.scale, self.clip_val = cfg.scale, cfg.clip_val
+        self.reward_after_update = cfg.reward_after_update
         # Input normalisation by batch statistics, as in URLB: BatchNorm without affine terms.
         # Its running statistics standardise the states that are not a replay batch.
         self.normalize = nn.BatchNorm1d(obs_dim, affine=False)
-        self.predictor: nn.Sequential = mlp(obs_dim, hidden_dim, rep_dim)
+        self.predictor: nn.Sequential = mlp(obs_dim, hidden_dim, cfg.rep_dim)
         self.target: nn.Sequential = copy.deepcopy(self.predictor)
         self.predictor.apply(weight_init)
         self.target.apply(weight_init)
         self.target.requires_grad_(False)
         self.error_rms: RunningMeanStd = RunningMeanStd((1,))
-        self.opt = make_adam(self.predictor.parameters(), lr)
+        self.opt = make_adam(self.predictor.parameters(), cfg.lr)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"predictor": self.opt}

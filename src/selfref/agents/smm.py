@@ -17,15 +17,17 @@ URLB's code placed this search in pretraining, where it never fired.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from selfref.agents.base import Meta, URLMethod
+from selfref.agents.base import Meta, URLMethod, settings
 from selfref.agents.diayn import one_hot_skill
 from selfref.replay import Batch, ReplayBuffer
+from selfref.schema import SMMConfig
 from selfref.utils import make_adam, mlp, weight_init
 
 
@@ -41,36 +43,33 @@ class SMM(URLMethod):
         obs_dim: int,
         action_dim: int,
         hidden_dim: int = 256,
-        skill_dim: int = 4,
-        sp_lr: float = 1e-3,
-        vae_lr: float = 1e-2,
-        vae_beta: float = 0.5,
-        vae_hidden_dim: int = 150,
-        code_dim: int = 128,
-        state_ent_coef: float = 1.0,
-        latent_ent_coef: float = 1.0,
-        latent_cond_ent_coef: float = 1.0,
+        cfg: SMMConfig | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        self.skill_dim = skill_dim
-        self.vae_beta = vae_beta
-        self.coefs = (state_ent_coef, latent_ent_coef, latent_cond_ent_coef)
-        self.code_dim = code_dim
+        cfg = settings(SMMConfig, cfg, overrides)
+        self.cfg: SMMConfig = cfg
+        self.skill_dim = cfg.skill_dim
+        self.vae_beta = cfg.vae_beta
+        self.coefs = (cfg.state_ent_coef, cfg.latent_ent_coef, cfg.latent_cond_ent_coef)
+        self.code_dim = cfg.code_dim
         # Gaussian encoder [mu, log var] and decoder on (s, z): the squared reconstruction error
         # is −log q(s|z) + const under a unit-variance Gaussian likelihood.
         self.vae = nn.ModuleDict(
             {
-                "enc": mlp(obs_dim + skill_dim, vae_hidden_dim, 2 * code_dim),
-                "dec": mlp(code_dim, vae_hidden_dim, obs_dim + skill_dim),
+                "enc": mlp(obs_dim + cfg.skill_dim, cfg.vae_hidden_dim, 2 * cfg.code_dim),
+                "dec": mlp(cfg.code_dim, cfg.vae_hidden_dim, obs_dim + cfg.skill_dim),
             }
         )
-        self.discriminator = mlp(obs_dim, hidden_dim, skill_dim)
+        self.discriminator = mlp(obs_dim, hidden_dim, cfg.skill_dim)
         self.apply(weight_init)
-        self.vae_opt = make_adam(self.vae.parameters(), vae_lr)
-        self.disc_opt = make_adam(self.discriminator.parameters(), sp_lr)
+        self.vae_opt = make_adam(self.vae.parameters(), cfg.vae_lr)
+        self.disc_opt = make_adam(self.discriminator.parameters(), cfg.sp_lr)
         self.num_seed_steps = 0
         # Finetuning search state, in buffers so a resumed run continues the same search.
-        self.register_buffer("ft_returns", torch.full((skill_dim,), float("nan")))  # NaN: untried
+        self.register_buffer(
+            "ft_returns", torch.full((cfg.skill_dim,), float("nan"))
+        )  # NaN: untried
         self.register_buffer("ft_step", torch.tensor(0))  # global step, from finetune_step
         self.register_buffer("ft_episode_start", torch.tensor(0))
 

@@ -26,7 +26,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs, schema
-from selfref.agents import DDPG, check_agent, check_method_settings
+from selfref.agents import DDPG, check_agent
 from selfref.config import changed_settings
 from selfref.envs.wrapper import TimeStep
 from selfref.errors import (
@@ -101,8 +101,6 @@ class Workspace:
         schema.check(cfg)  # types and ranges first: seed=abc must not reach a file name
         self.agent_name: str = cfg.agent.name
         check_agent(self.agent_name, pretrain=self.pretrain)
-        settings: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
-        check_method_settings(self.agent_name, {k: v for k, v in settings.items() if k != "name"})
         if self.pretrain:
             if cfg.domain not in envs.DOMAINS:
                 raise ConfigError(
