@@ -4,13 +4,22 @@ place for `Workspace` (resume, finetune, `restore`), `selfref distill` and `self
 
 from __future__ import annotations
 
+import random
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
 
 from selfref import envs
 from selfref.errors import ConfigError
 from selfref.sr import SRConfig
-from selfref.utils import verified_torch_load
+from selfref.utils import atomic_torch_save, verified_torch_load
+
+if TYPE_CHECKING:
+    from selfref.agents import DDPG
+    from selfref.envs.wrapper import Env
+    from selfref.sr import SelfReference
 
 SNAPSHOT_FORMAT = "selfref-snapshot/1"
 CHECKPOINT_FORMAT = "selfref-checkpoint/1"
@@ -24,6 +33,41 @@ def snapshot_path(
     `<pretrain_dir>/<domain>/<agent>/seed<seed>/snapshots/snapshot_<frames>.pt`."""
     return (
         Path(pretrain_dir) / domain / agent / f"seed{seed}" / "snapshots" / f"snapshot_{frames}.pt"
+    )
+
+
+def write_snapshot(
+    path: Path,
+    *,
+    agent_name: str,
+    domain: str,
+    seed: int,
+    frames: int,
+    obs_dim: int,
+    action_dim: int,
+    agent: DDPG,
+    sr: SRConfig,
+    intrinsic_return: float | None,
+) -> None:
+    """A pretraining snapshot: the networks finetuning starts from (no optimiser moments; with
+    SR also its query policy and reference memory), what `load_snapshot` checks them against,
+    and the mean intrinsic return of the pretraining episodes so far (the forgetting measure's
+    denominator)."""
+    atomic_torch_save(
+        {
+            "format": SNAPSHOT_FORMAT,
+            "agent": agent_name,
+            "domain": domain,
+            "seed": seed,
+            "frames": frames,
+            "obs_dim": obs_dim,
+            "action_dim": action_dim,
+            "hidden_dim": agent.hidden_dim,
+            "sr": sr.to_dict() if sr.enabled else False,
+            "state": agent.snapshot_state_dict(),
+            "intrinsic_return": intrinsic_return,
+        },
+        path,
     )
 
 
@@ -90,3 +134,54 @@ def read_checkpoint(path: Path, fix: str) -> dict[str, Any]:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{path} is not a selfref checkpoint")
     return ckpt
+
+
+#: What a checkpoint holds besides its format: everything a run continues from as if it had never
+#: stopped. `config` is the resolved run config (a resume must not change it), `episode` the
+#: episode in progress (None at an episode boundary), `rng` every generator's state
+#: (`rng_states`).
+CHECKPOINT_KEYS = (
+    "config",
+    "agent",
+    "replay",
+    "counters",
+    "saved_snapshots",
+    "next_eval_frame",
+    "last_eval",
+    "forgetting",
+    "rng",
+    "episode",
+)
+
+
+def write_checkpoint(path: Path, **parts: Any) -> None:
+    """A run's checkpoint, written atomically: exactly the `CHECKPOINT_KEYS`."""
+    if sorted(parts) != sorted(CHECKPOINT_KEYS):
+        missing, extra = set(CHECKPOINT_KEYS) - set(parts), set(parts) - set(CHECKPOINT_KEYS)
+        raise TypeError(f"checkpoint parts: missing {sorted(missing)}, unknown {sorted(extra)}")
+    atomic_torch_save({"format": CHECKPOINT_FORMAT, **parts}, path)
+
+
+def rng_states(env: Env, eval_env: Env, sr: SelfReference | None) -> dict[str, Any]:
+    """Every random generator a run draws from (the checkpoint's `rng`)."""
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(legacy=False),
+        "python": random.getstate(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "env": env.get_rng_state(),
+        "eval_env": eval_env.get_rng_state(),
+        "sr_eval": sr.eval_rng_states() if sr is not None else None,
+    }
+
+
+def set_rng_states(rng: dict[str, Any], env: Env, eval_env: Env, sr: SelfReference | None) -> None:
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+    if rng.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    env.set_rng_state(rng["env"])
+    eval_env.set_rng_state(rng["eval_env"])
+    if sr is not None and rng.get("sr_eval") is not None:
+        sr.set_eval_rng_states(rng["sr_eval"])

@@ -13,7 +13,6 @@ import errno
 import gc
 import json
 import math
-import random
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -31,31 +30,30 @@ from selfref.config import changed_settings
 from selfref.envs.wrapper import TimeStep
 from selfref.errors import (
     ConfigError,
-    NonFiniteError,
     Preempted,
-    WriteFailed,
     first_line,
 )
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig, make_agent, self_reference
 from selfref.sr.memory import archive_size
 from selfref.train.checkpoint import (
-    CHECKPOINT_FORMAT,
     CHECKPOINT_NAME,
-    SNAPSHOT_FORMAT,
     load_snapshot,
     read_checkpoint,
+    rng_states,
+    set_rng_states,
     snapshot_path,
+    write_checkpoint,
+    write_snapshot,
 )
+from selfref.train.guard import Guard, learned_state
 from selfref.train.hooks import Episode, ForgettingProbes, Hook, MethodSkills, SelfReferenceHook
 from selfref.train.logger import Logger, start_wandb
 from selfref.train.video import VIDEO_DIR, VideoRecorder, camera_for
 from selfref.utils import (
     RunLock,
     StopRequest,
-    atomic_torch_save,
     atomic_write_text,
-    first_non_finite,
     flush_denormals,
     keep_freed_memory,
     pick_device,
@@ -154,6 +152,7 @@ class Workspace:
             f"[{self.phase} {self.task if not self.pretrain else self.domain} "
             f"{self.run_name} s{cfg.seed}]"
         )
+        self.guard = Guard(self.run_dir, self.tag, lambda: self.global_frame)
 
     @classmethod
     def restore(cls, run_dir: str | Path) -> Workspace:
@@ -257,7 +256,6 @@ class Workspace:
         gc.freeze()
         self.next_eval_frame = 0
         self.last_eval: dict[str, Any] | None = None
-        self.checkpoint_frame: int | None = None  # of the checkpoint on disk, for the guard
         self.resume_episode: dict[str, Any] | None = None  # a mid-episode checkpoint's episode
 
     def _make_hooks(self) -> list[Hook]:
@@ -298,26 +296,21 @@ class Workspace:
 
     def save_snapshot(self, frames: int) -> Path:
         path = self.snapshot_dir() / f"snapshot_{frames}.pt"
-        self._finite(self._learned_state(), "in the snapshot to be written")
+        self.guard.state(learned_state(self.agent, self.sr), "in the snapshot to be written")
         mean = self.probes.intrinsic.mean if self.probes is not None else None
-        if mean is not None and not math.isfinite(mean):
-            raise self._non_finite("mean intrinsic return in the snapshot to be written", mean)
-        atomic_torch_save(
-            {
-                "format": SNAPSHOT_FORMAT,
-                "agent": self.agent_name,
-                "domain": self.domain,
-                "seed": int(self.cfg.seed),
-                "frames": frames,
-                "obs_dim": self.env.obs_dim,
-                "action_dim": self.env.action_dim,
-                "hidden_dim": self.agent.hidden_dim,
-                "sr": self.sr_cfg.to_dict() if self.sr_cfg.enabled else False,
-                "state": self.agent.snapshot_state_dict(),
-                # The mean intrinsic return of the pretraining episodes so far (forgetting.py).
-                "intrinsic_return": mean,
-            },
+        if mean is not None:
+            self.guard.value("mean intrinsic return in the snapshot to be written", mean)
+        write_snapshot(
             path,
+            agent_name=self.agent_name,
+            domain=self.domain,
+            seed=int(self.cfg.seed),
+            frames=frames,
+            obs_dim=self.env.obs_dim,
+            action_dim=self.env.action_dim,
+            agent=self.agent,
+            sr=self.sr_cfg,
+            intrinsic_return=mean,
         )
         self.saved_snapshots.append(frames)
         return path
@@ -326,98 +319,25 @@ class Workspace:
         """Everything needed to continue as if never stopped. Written at episode boundaries
         (the env RNG reproduces the next reset), or on a stop signal mid-episode with the
         `episode` in progress: the simulator's state and the loop's (`_episode_state`)."""
-        self._finite(self._learned_state(), "in the checkpoint to be written")
-        agent = self.agent.state_dict()
-        atomic_torch_save(
-            {
-                "format": CHECKPOINT_FORMAT,
-                "config": OmegaConf.to_container(self.cfg, resolve=True),
-                "agent": agent,
-                "replay": self.replay.state_dict(),
-                "counters": vars(self.counters).copy(),
-                "saved_snapshots": list(self.saved_snapshots),
-                "next_eval_frame": self.next_eval_frame,
-                "last_eval": self.last_eval,
-                "forgetting": (
-                    self.probes.state_dict()
-                    if self.probes is not None
-                    else {"intrinsic": None, "drift": None, "at": None}
-                ),
-                "rng": self._rng_states(),
-                "episode": episode,
-            },
+        self.guard.state(learned_state(self.agent, self.sr), "in the checkpoint to be written")
+        write_checkpoint(
             self.run_dir / CHECKPOINT_NAME,
+            config=OmegaConf.to_container(self.cfg, resolve=True),
+            agent=self.agent.state_dict(),
+            replay=self.replay.state_dict(),
+            counters=vars(self.counters).copy(),
+            saved_snapshots=list(self.saved_snapshots),
+            next_eval_frame=self.next_eval_frame,
+            last_eval=self.last_eval,
+            forgetting=(
+                self.probes.state_dict()
+                if self.probes is not None
+                else {"intrinsic": None, "drift": None, "at": None}
+            ),
+            rng=rng_states(self.env, self.eval_env, self.sr),
+            episode=episode,
         )
-        self.checkpoint_frame = self.global_frame
-
-    # ------------------------------------------------------------------- the non-finite guard
-    def _non_finite(self, what: str, value: object) -> NonFiniteError:
-        """Stop the run, keeping the last good checkpoint: every value is checked before it
-        reaches a checkpoint or snapshot, so that file never held a NaN."""
-        ckpt = self.run_dir / CHECKPOINT_NAME
-        if self.checkpoint_frame is not None and ckpt.exists():
-            kept = f"the last good checkpoint (frame {self.checkpoint_frame:,}) is kept: {ckpt}"
-        else:
-            kept = "no checkpoint had been written yet"
-        return NonFiniteError(
-            f"{self.tag} non-finite {what} ({value}) at frame {self.global_frame:,}; stopped "
-            f"before it reached a checkpoint or snapshot; {kept} (a lower ddpg.lr or other "
-            "settings need a new run directory)"
-        )
-
-    def _write_failed(self, exc: OSError) -> WriteFailed:
-        """Every file is replaced atomically, so what the failed write would have replaced is
-        still whole: the run resumes from its last complete checkpoint."""
-        ckpt = self.run_dir / CHECKPOINT_NAME
-        fix = "free some space" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else "fix that"
-        if ckpt.exists() and self.checkpoint_frame is not None:
-            then = f"it resumes from its last complete checkpoint (frame {self.checkpoint_frame:,})"
-        else:
-            then = "it starts over (no checkpoint had been written yet)"
-        return WriteFailed(
-            f"{self.tag} cannot write {exc.filename or self.run_dir}: {exc.strerror}; "
-            f"{fix} and run the same command again: {then}"
-        )
-
-    def _check_metrics(self, metrics: dict[str, float]) -> dict[str, float]:
-        for name, value in metrics.items():  # a few floats per update: ~1 µs
-            if not math.isfinite(value):
-                raise self._non_finite(name, value)
-        return metrics
-
-    def _check_action(self, action: np.ndarray) -> np.ndarray:
-        if not np.isfinite(action).all():
-            raise self._non_finite("action", action.tolist())
-        return action
-
-    def _learned_state(self) -> dict[str, Any]:
-        """What gradient steps change: every network's parameters and every optimiser's state
-        (by reference). Checked at each episode's end and before each save, so that an Adam
-        moment that overflowed while the losses stay finite (`ddpg.lr=1e6`) stops the run
-        within an episode. Buffers are left out: some hold sentinels (CIC's best return of
-        the skill search starts at -inf, SMM's untried skills are NaN), and the statistics
-        among them reach the rewards, which are checked each update."""
-        agent = self.agent
-        state: dict[str, Any] = {
-            name: dict(getattr(agent, name).named_parameters())
-            for name in ("actor", "critic", "critic_target")
-        }
-        state["actor_opt"] = agent.actor_opt.state_dict()
-        state["critic_opt"] = agent.critic_opt.state_dict()
-        if agent.method is not None:
-            state["method"] = dict(agent.method.named_parameters())
-            state["method_opt"] = {k: o.state_dict() for k, o in agent.method.optimizers().items()}
-        if self.sr is not None and self.sr.query is not None:
-            query = self.sr.query
-            state["sr_query"] = dict(query.policy.named_parameters())
-            state["sr_query_opt"] = query.opt.state_dict()
-        return state
-
-    def _finite(self, state: dict[str, Any], where: str) -> None:
-        """Stop unless every tensor in `state` is finite."""
-        bad = first_non_finite(state)
-        if bad is not None:
-            raise self._non_finite(f"{bad} {where}", "nan or inf")
+        self.guard.checkpoint_frame = self.global_frame
 
     def load_checkpoint(self, path: Path) -> None:
         # On CPU: RNG states and numpy-backed state must be CPU tensors; modules and optimisers
@@ -444,30 +364,8 @@ class Workspace:
         self.resume_episode = ckpt.get("episode")
         if self.resume_episode is not None:  # before the RNGs: the env's reset draws from one
             self.env.set_state(self.resume_episode["env"])
-        self._set_rng_states(ckpt["rng"])
-        self.checkpoint_frame = self.global_frame
-
-    def _rng_states(self) -> dict[str, Any]:
-        return {
-            "torch": torch.get_rng_state(),
-            "numpy": np.random.get_state(legacy=False),
-            "python": random.getstate(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            "env": self.env.get_rng_state(),
-            "eval_env": self.eval_env.get_rng_state(),
-            "sr_eval": self.sr.eval_rng_states() if self.sr is not None else None,
-        }
-
-    def _set_rng_states(self, rng: dict[str, Any]) -> None:
-        torch.set_rng_state(rng["torch"])
-        np.random.set_state(rng["numpy"])
-        random.setstate(rng["python"])
-        if rng.get("cuda") is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
-        self.env.set_rng_state(rng["env"])
-        self.eval_env.set_rng_state(rng["eval_env"])
-        if self.sr is not None and rng.get("sr_eval") is not None:
-            self.sr.set_eval_rng_states(rng["sr_eval"])
+        set_rng_states(ckpt["rng"], self.env, self.eval_env, self.sr)
+        self.guard.checkpoint_frame = self.global_frame
 
     # --------------------------------------------------------------------------------- phases
     def evaluate(self, final: bool = False, stoppable: bool = False) -> dict[str, Any]:
@@ -491,13 +389,12 @@ class Workspace:
                 action = self.agent.act(
                     ep.time_step.observation, meta, self.counters.global_step, True, ep.keys
                 )
-                ep.time_step = self.eval_env.step(self._check_action(action))
+                ep.time_step = self.eval_env.step(self.guard.action(action))
                 if recording:
                     video.record(self.eval_env)  # type: ignore[union-attr]
                 total += ep.time_step.reward
                 length += 1
-            if not math.isfinite(total):
-                raise self._non_finite("evaluation return", total)
+            self.guard.value("evaluation return", total)
             if recording:
                 path = video.save(self.global_frame)  # type: ignore[union-attr]
                 self.logger.add_video(path, self.global_frame)
@@ -534,7 +431,7 @@ class Workspace:
         except OSError as exc:
             if exc.errno not in WRITE_ERRNOS:
                 raise
-            raise self._write_failed(exc) from None
+            raise self.guard.write_failed(exc) from None
         finally:
             lock.release()
             if [p.name for p in self.run_dir.iterdir()] == [RunLock.NAME]:  # refused in _build
@@ -597,14 +494,14 @@ class Workspace:
             t0 = clock()
             self._at("before_act", ep, c.global_step)
             obs = ep.time_step.observation
-            action = self._check_action(
+            action = self.guard.action(
                 agent.act(obs, ep.meta, c.global_step, False, extra_keys=ep.keys)
             )
             t1 = clock()
             next_step = self.env.step(action)
             t2 = clock()
             if not math.isfinite(next_step.reward):
-                raise self._non_finite("task reward", next_step.reward)
+                raise self.guard.non_finite("task reward", next_step.reward)
             replay.add(obs, action, next_step.reward, next_step.discount, **ep.meta, **ep.extras)
             c.global_step += 1
             self._at("after_step", ep, action, next_step, c.global_step)
@@ -616,7 +513,7 @@ class Workspace:
                 batch = replay.sample(batch_size)
                 t4 = clock()
                 metrics = agent.update(batch, c.global_step, self.pretrain)
-                self.logger.add_metrics(self._check_metrics(metrics))
+                self.logger.add_metrics(self.guard.metrics(metrics))
                 timings["time/sample_ms"] = (t4 - t3) * 1e3
                 timings["time/update_ms"] = (clock() - t4) * 1e3
             self.logger.add_metrics(timings)
@@ -631,7 +528,7 @@ class Workspace:
         for hook in self.hooks:
             metrics = getattr(hook, point)(*args)
             if metrics:
-                self.logger.add_metrics(self._check_metrics(metrics))
+                self.logger.add_metrics(self.guard.metrics(metrics))
 
     def _new_episode(self) -> Episode:
         ep = Episode(self.env.reset())
@@ -646,14 +543,14 @@ class Workspace:
         every = self.cfg.eval_every_frames
         if self.global_frame < self.next_eval_frame:
             return
-        rng = self._rng_states()
+        rng = rng_states(self.env, self.eval_env, self.sr)
         try:
             # The last evaluation: no episode starts at or past the next one's frame before the
             # end, and `_finish` will not find one overdue.
             last = self.global_frame + every > self.cfg.num_train_frames
             self.evaluate(final=last, stoppable=True)
         except _EvaluationStopped:  # redone on resume, from the same generators
-            self._set_rng_states(rng)
+            set_rng_states(rng, self.env, self.eval_env, self.sr)
             self._stop_now(ep)
         self.next_eval_frame = self.global_frame + every
 
@@ -680,13 +577,14 @@ class Workspace:
             },
         )
         self.logger.console("train", frame, row)
-        self._finite(self._learned_state(), "among the weights and optimiser moments")
+        learned = learned_state(self.agent, self.sr)
+        self.guard.state(learned, "among the weights and optimiser moments")
         for due in sorted(self.cfg.snapshots):
             if frame >= due and due not in self.saved_snapshots:
                 path = self.save_snapshot(due)
                 print(f"{self.tag} saved snapshot {path}", flush=True)
         every = self.cfg.checkpoint_every_frames
-        if every > 0 and frame - (self.checkpoint_frame or 0) >= every:
+        if every > 0 and frame - (self.guard.checkpoint_frame or 0) >= every:
             self.save_checkpoint()
 
     # ------------------------------------------------------------------- stopping on a signal
