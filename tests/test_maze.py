@@ -258,7 +258,8 @@ def test_bad_input_is_one_line(
 
 # ------------------------------------------------------------------------ runs side by side
 class FakeRuns:
-    """Stands in for `ensure_run`: records when each run starts and ends, fails on request."""
+    """Stands in for `sweep.run_process`: records when each run starts and ends, writes the
+    snapshots a pretraining run produces, fails on request."""
 
     def __init__(self, fail: tuple[str, int] | None = None) -> None:
         self.events: list[tuple[str, str]] = []
@@ -266,9 +267,9 @@ class FakeRuns:
         self.fail = fail
         self.lock = threading.Lock()
 
-    def __call__(self, config: str, overrides: list[str], label: str) -> Path:
-        opts = dict(o.split("=", 1) for o in overrides)
-        name = f"{config} sr={opts['sr']} seed={opts['seed']}"
+    def __call__(self, run: maze.sweep.Run, log: Path | None) -> int:
+        opts = maze._settings(run)
+        name = f"{run.phase} sr={opts['sr']} seed={opts['seed']}"
         with self.lock:
             self.events.append(("start", name))
             self.running += 1
@@ -278,24 +279,32 @@ class FakeRuns:
             self.running -= 1
             self.events.append(("end", name))
         if self.fail == (opts["sr"], int(opts["seed"])):
-            raise maze.ConfigError(f"{name} failed")
-        return Path(name)
+            return 1
+        for path in run.produces:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.touch()
+        return 0
+
+
+@pytest.fixture
+def no_visited(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(maze, "load_visited", lambda run_dir: None)
 
 
 def test_workers_run_side_by_side_and_finetune_waits_for_its_snapshot(
-    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path, no_visited: None
 ) -> None:
     fake = FakeRuns()
-    monkeypatch.setattr(maze, "ensure_run", fake)
-    runs, finetune = maze.run_all(maze.Plan(seeds=2, workers=2))
+    runs, finetune = maze.run_all(maze.Plan(seeds=2, workers=2, root=tmp_path), fake)
     assert fake.most == 2
+    pretrain = tmp_path.resolve() / "pretrain" / "point_mass_maze"
     assert runs == {
-        (sr, seed): Path(f"pretrain sr={'on' if sr else 'off'} seed={seed}")
+        (sr, seed): pretrain / ("apt_sr" if sr else "apt") / f"seed{seed}"
         for seed in (0, 1)
         for sr in (False, True)
     }
     assert list(runs) == [(False, 0), (True, 0), (False, 1), (True, 1)]
-    assert finetune == Path("finetune sr=on seed=0")
+    assert finetune.parts[-4:] == ("point_mass_maze_reach_top_left", "apt_sr", "pt100000", "seed0")
     starts = [name for kind, name in fake.events if kind == "start"]
     assert starts[-1] == "finetune sr=on seed=0"  # queued behind every pretraining run...
     assert fake.events.index(("end", "pretrain sr=on seed=0")) < fake.events.index(
@@ -303,32 +312,53 @@ def test_workers_run_side_by_side_and_finetune_waits_for_its_snapshot(
     )
 
 
-def test_one_worker_runs_in_order_and_a_failure_starts_nothing_more(
-    monkeypatch: pytest.MonkeyPatch,
+def test_one_worker_runs_in_order_and_a_failure_is_one_line(
+    tmp_path: Path, no_visited: None
 ) -> None:
     fake = FakeRuns()
-    monkeypatch.setattr(maze, "ensure_run", fake)
-    maze.run_all(maze.Plan(seeds=2))
+    maze.run_all(maze.Plan(seeds=2, root=tmp_path / "a"), fake)
     assert fake.most == 1
     assert [n for k, n in fake.events if k == "start"] == [
         "pretrain sr=off seed=0", "pretrain sr=on seed=0", "pretrain sr=off seed=1",
         "pretrain sr=on seed=1", "finetune sr=on seed=0",
     ]  # fmt: skip
 
+    # The SR run of seed 0 fails: the other runs go on, the finetuning cannot start.
     fake = FakeRuns(fail=("on", 0))
-    monkeypatch.setattr(maze, "ensure_run", fake)
-    with pytest.raises(maze.ConfigError, match="sr=on seed=0 failed"):
-        maze.run_all(maze.Plan(seeds=2))
+    with pytest.raises(maze.ConfigError, match=r"sr=on .*failed \(exit status 1\)"):
+        maze.run_all(maze.Plan(seeds=2, root=tmp_path / "b"), fake)
     assert [n for k, n in fake.events if k == "start"] == [
-        "pretrain sr=off seed=0",
-        "pretrain sr=on seed=0",
-    ]
+        "pretrain sr=off seed=0", "pretrain sr=on seed=0", "pretrain sr=off seed=1",
+        "pretrain sr=on seed=1",
+    ]  # fmt: skip
+
+
+def test_the_grid_is_the_sweeps_and_its_runs_are_the_plans() -> None:
+    """`selfref maze` runs the `maze` sweep grid: `selfref sweep maze` with the same overrides
+    plans the same runs, and each run's config is what the maze asks for."""
+    plan = maze.Plan(seeds=2, frames=2000, finetune_frames=1000, extra=["sr.k=5"])
+    grid = maze.sweep.plan(maze.GRID, plan.sweep_overrides())
+    assert [r.phase for r in grid.runs] == ["pretrain"] * 4 + ["finetune"]
+    cfg = maze.compose("pretrain", list(grid.runs[1].overrides))
+    assert (cfg.agent.name, cfg.domain, cfg.seed, cfg.sr.enabled) == ("apt", maze.DOMAIN, 0, True)
+    assert (cfg.num_train_frames, list(cfg.snapshots), cfg.sr.k) == (
+        2000,
+        [500, 1000, 1500, 2000],
+        5,
+    )
+    assert cfg.keep_checkpoint
+    ft = maze.compose("finetune", list(grid.runs[-1].overrides))
+    assert (ft.task, ft.seed, ft.snapshot_ts, ft.num_train_frames) == (maze.TASK, 0, 2000, 1000)
+    assert (ft.eval_every_frames, ft.num_eval_episodes, ft.keep_checkpoint) == (0, 1, True)
+    assert grid.runs[-1].snapshot == grid.runs[1].produces[-1]
 
 
 def test_configs_compose_from_several_threads_at_once() -> None:
     """`--workers N` composes each run's config in its own thread; Hydra's compose API has one
     global instance, which refuses a second initialisation while the first is open."""
-    overrides = maze.Plan(seeds=1).pretrain_overrides(True, 0)
+    overrides = list(
+        maze.sweep.plan(maze.GRID, maze.Plan(seeds=1).sweep_overrides()).runs[1].overrides
+    )
     want = OmegaConf.to_container(maze.compose("pretrain", overrides))
     with ThreadPoolExecutor(max_workers=4) as pool:
         got = list(pool.map(lambda _: maze.compose("pretrain", overrides), range(8)))
@@ -347,7 +377,8 @@ def test_tiny_real_run_and_reuse(
     args += ["--root", str(root), "--out", str(out), *TINY, *TINY_SR]
     maze.main(args)
     printed = capfd.readouterr().out
-    assert "[1/3] pretrain apt seed 0" in printed and "[3/3] finetune apt+sr seed 0" in printed
+    assert "[sweep 1/3] start selfref pretrain +experiment=maze_pretrain agent=apt" in printed
+    assert "[sweep 3/3] start selfref finetune +experiment=maze_finetune agent=apt" in printed
     for name in ("visitation.png", "visitation.pdf", "coverage.png", "coverage.pdf",
                  "coverage.csv", "queries_pretrain.png", "queries_finetune.png"):  # fmt: skip
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
@@ -380,7 +411,7 @@ def test_tiny_real_run_and_reuse(
     def no_training(*_: object, **__: object) -> None:
         raise AssertionError("a finished run was trained again")
 
-    monkeypatch.setattr(maze.subprocess, "run", no_training)
+    monkeypatch.setattr(maze.sweep.subprocess, "Popen", no_training)
     maze.main(args)
     assert capfd.readouterr().out.count("finished, reused") == 3
 

@@ -67,6 +67,7 @@ SIZES = {
         "efficiency_quadruped_finetune": 1 * 2 * 4 * 3,
         "efficiency_quadruped_finetune_scratch": 1 * 2 * 4 * 3,
     },
+    "maze": {"maze_pretrain": 1 * 1 * 3 * 2, "maze_finetune": 1},
 }
 assert SIZES["main"] == {"main_pretrain": 480, "main_finetune": 1920}  # the paper's 1920
 
@@ -218,6 +219,7 @@ def test_ablations_reuse_the_main_grids_runs(grids):
         "ablation_window": 3,
         "ablation_hidden": 0,
         "efficiency_quadruped": 0,  # 100k-frame runs of their own
+        "maze": 0,
     }
     # ... as the same runs: their configs, composed by Hydra from either command, are equal.
     with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
@@ -606,7 +608,7 @@ def test_a_slurm_jobs_checkpoint_lets_the_run_checkpoint_then_requeues_it(tmp_pa
             ["nope"],
             "unknown experiment 'nope'; valid choices: ablation_D, ablation_budget, "
             "ablation_hidden, ablation_k, ablation_mode, ablation_window, efficiency_quadruped, "
-            "main (or one stage of one, e.g. main_pretrain)",
+            "main, maze (or one stage of one, e.g. main_pretrain)",
         ),
         (
             ["main", "--launcher", "cloud"],

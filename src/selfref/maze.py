@@ -11,20 +11,19 @@ trajectories the query retrieves.
 
     selfref maze --frames 100000 --seeds 3 torch_threads=1
 
-Runs go through the real `selfref pretrain|finetune` CLI (a subprocess each; `--workers N`
-runs N side by side) and are reused when finished. docs/maze.md explains the figures and the
-choices behind them.
+The runs are the `maze` sweep grid (configs/experiment/maze_{pretrain,finetune}.yaml), run by the
+sweep's scheduler: each a real `selfref pretrain|finetune` subprocess, `--workers N` side by side
+(each with its share of the cores), the finetuning once its snapshot exists, finished runs
+reused. `selfref sweep maze` runs the same runs (also on Slurm). docs/maze.md explains the
+figures and the choices behind them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from collections.abc import Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -42,8 +41,10 @@ from matplotlib.patches import Circle, Rectangle
 from omegaconf import DictConfig, OmegaConf
 
 from selfref import config as selfref_config
+from selfref import sweep
 from selfref.config import changed_settings
-from selfref.errors import ConfigError, first_line
+from selfref.errors import ConfigError
+from selfref.utils import StopRequest
 
 if TYPE_CHECKING:
     from selfref.train.workspace import Workspace
@@ -597,35 +598,25 @@ class Plan:
             )
         check_extra(self.extra)
 
-    def pretrain_overrides(self, sr: bool, seed: int) -> list[str]:
+    def sweep_overrides(self) -> list[str]:
+        """The `maze` sweep grid's overrides for this plan (`selfref sweep maze <these>` runs
+        the same runs)."""
         snaps = ",".join(map(str, sorted(set(quarters(self.frames)))))
         return [
             f"agent={self.agent}",
-            f"domain={DOMAIN}",
-            f"sr={'on' if sr else 'off'}",
-            f"seed={seed}",
-            f"num_train_frames={self.frames}",
-            f"snapshots=[{snaps}]",
-            "keep_checkpoint=true",
+            "pretrain.seed=" + ",".join(map(str, range(self.seeds))),
+            f"pretrain.num_train_frames={self.frames}",
+            f"pretrain.snapshots=[{snaps}]",
+            f"finetune.task={self.task}",
+            f"finetune.snapshot_ts={self.frames}",
+            f"finetune.num_train_frames={self.finetune_frames}",
             f"root_dir={self.root.resolve()}",
             *self.extra,
         ]
 
-    def finetune_overrides(self, seed: int) -> list[str]:
-        return [
-            f"agent={self.agent}",
-            f"task={self.task}",
-            "sr=on",
-            f"seed={seed}",
-            f"snapshot_ts={self.frames}",
-            f"num_train_frames={self.finetune_frames}",
-            # Evaluation is not what this figure is about: one short one at the end.
-            "eval_every_frames=0",
-            "num_eval_episodes=1",
-            "keep_checkpoint=true",
-            f"root_dir={self.root.resolve()}",
-            *self.extra,
-        ]
+
+#: The sweep grid of this experiment: configs/experiment/maze_{pretrain,finetune}.yaml.
+GRID = "maze"
 
 
 def _same_run(run_dir: Path, cfg: DictConfig) -> None:
@@ -638,26 +629,6 @@ def _same_run(run_dir: Path, cfg: DictConfig) -> None:
             f"{run_dir} holds a finished run with other settings ({'; '.join(differ)}); "
             "pass another --root or delete that directory"
         )
-
-
-def ensure_run(config: str, overrides: list[str], label: str) -> Path:
-    """Run `selfref <config> <overrides>` unless its directory holds the same finished run."""
-    cfg = compose(config, overrides)
-    run_dir = Path(cfg.run_dir)
-    done = run_dir / ("summary.json" if config == "pretrain" else "result.json")
-    if done.is_file():
-        _same_run(run_dir, cfg)
-        print(f"selfref maze: {label}: finished, reused {run_dir}", flush=True)
-        return run_dir
-    print(f"selfref maze: {label} -> {run_dir}", flush=True)
-    cmd = [sys.executable, "-m", "selfref", config, *overrides]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    rc = subprocess.run(cmd, env=env).returncode
-    if rc != 0:
-        raise ConfigError(f"`selfref {' '.join([config, *overrides])}` failed (exit status {rc})")
-    if config == "pretrain":
-        load_visited(run_dir)  # writes visited.npz now, beside summary.json
-    return run_dir
 
 
 # ------------------------------------------------------------------------ the query module
@@ -712,45 +683,47 @@ def trace_queries(ws: Workspace, seed: int) -> QueryTrace:
     )
 
 
-def run_all(plan: Plan) -> tuple[dict[tuple[bool, int], Path], Path]:
-    """Every pretraining run, then the finetuning of the first seed's SR run, up to
-    `plan.workers` at a time in that order (the finetuning joins the queue once its snapshot
-    exists). A failed run stops the queue: the runs already going finish, no other starts.
-    Returns the pretraining run directories by (sr, seed) and the finetuning one."""
-    jobs = [(sr, seed) for seed in range(plan.seeds) for sr in (False, True)]
-    total = len(jobs) + 1
-    queue: list[tuple[str, list[str], str, tuple[bool, int] | None]] = []
-    for i, (sr, seed) in enumerate(jobs, 1):
-        label = f"[{i}/{total}] pretrain {method_label(plan.agent, sr)} seed {seed} "
-        label += f"({plan.frames:,} frames)"
-        queue.append(("pretrain", plan.pretrain_overrides(sr, seed), label, (sr, seed)))
+def _settings(run: sweep.Run) -> dict[str, str]:
+    return dict(o.lstrip("+").split("=", 1) for o in run.overrides if "=" in o)
+
+
+def run_all(
+    plan: Plan, runner: sweep.Runner = sweep.run_process
+) -> tuple[dict[tuple[bool, int], Path], Path]:
+    """The `maze` grid's runs by the sweep's scheduler (`sweep.run_pool`): `plan.workers` at a
+    time, pretraining first, seeds in order, and the finetuning once its snapshot exists. A
+    finished run is reused if its settings are these (refused otherwise). Each pretraining
+    run's visited positions are written beside its summary (`visited.npz`). Returns the
+    pretraining run directories by (sr, seed) and the finetuning one."""
+    grid = sweep.plan(GRID, plan.sweep_overrides())
+    for run in grid.runs:
+        if run.done:
+            _same_run(run.run_dir, compose(run.phase, list(run.overrides)))
+            print(f"selfref maze: finished, reused {run.run_dir}", flush=True)
+    if plan.workers > 1:
+        grid = sweep.share_cores(grid, plan.workers)
+
+    def echo(message: str) -> None:
+        print(f"selfref maze: {message.removeprefix('[sweep] ')}", flush=True)
+
+    with StopRequest() as stop:
+        outcome = sweep.run_pool(grid, plan.workers, runner, logs=False, echo=echo, stop=stop)
+    if outcome.signal_name:
+        raise ConfigError(
+            f"stopped by {outcome.signal_name}; the running runs checkpointed: run the same "
+            "command to go on"
+        )
+    if outcome.failed or outcome.blocked:
+        run, code = outcome.failed[0] if outcome.failed else (outcome.blocked[0], None)
+        why = f"failed (exit status {code})" if code is not None else "could not start"
+        raise ConfigError(f"`{run.command()}` {why}")
     runs: dict[tuple[bool, int], Path] = {}
-    finetune_dir: Path | None = None
-    with ThreadPoolExecutor(max_workers=plan.workers) as pool:
-        running: dict[Future[Path], tuple[bool, int] | None] = {}
-        while queue or running:
-            while queue and len(running) < plan.workers:
-                config, overrides, label, key = queue.pop(0)
-                running[pool.submit(ensure_run, config, overrides, label)] = key
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for job in done:
-                key = running.pop(job)
-                if job.exception() is not None and running:  # say so now, not when they end
-                    print(
-                        f"selfref maze: {first_line(job.exception())}; no new runs start, "
-                        f"waiting for the {len(running)} already going",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                if key is None:
-                    finetune_dir = job.result()
-                    continue
-                runs[key] = job.result()  # a failure raises here; `with` waits for the rest
-                if key == (True, 0):
-                    label = f"[{total}/{total}] finetune {method_label(plan.agent, True)} "
-                    label += f"seed 0 on {plan.task} ({plan.finetune_frames:,} frames)"
-                    queue.append(("finetune", plan.finetune_overrides(0), label, None))
-    assert finetune_dir is not None
+    finetune_dir = next(r.run_dir for r in grid.runs if r.phase == "finetune")
+    for run in grid.runs:
+        if run.phase == "pretrain":
+            opts = _settings(run)
+            runs[opts["sr"] == "on", int(opts["seed"])] = run.run_dir
+            load_visited(run.run_dir)  # writes visited.npz beside summary.json once
     return dict(sorted(runs.items(), key=lambda kv: kv[0][::-1])), finetune_dir
 
 
@@ -762,9 +735,10 @@ def run(plan: Plan) -> dict[str, list[Path]]:
 
     plan.validate()
     # Refuse bad pass-through overrides before the first hour of training, not after it.
-    probe = compose("pretrain", plan.pretrain_overrides(True, 0))
-    Workspace(probe, probe.run_dir)  # checks the config; builds nothing
-    compose("finetune", plan.finetune_overrides(0))
+    grid = sweep.plan(GRID, plan.sweep_overrides())
+    for run in grid.runs[:2]:  # one without SR, one with
+        probe = compose("pretrain", list(run.overrides))
+        Workspace(probe, probe.run_dir)  # checks the config; builds nothing
 
     seeds = list(range(plan.seeds))
     runs, finetune_dir = run_all(plan)
@@ -896,8 +870,8 @@ def parse_args(argv: Sequence[str]) -> Plan:
         "--workers",
         type=int,
         default=1,
-        help="runs side by side (default %(default)s; give each a share of the cores with "
-        "torch_threads=...)",
+        help="runs side by side (default %(default)s; each gets an equal share of the cores "
+        "unless torch_threads=... is given)",
     )
     p.add_argument("overrides", nargs="*", help="key=value overrides for every run")
     args = p.parse_intermixed_args(list(argv))

@@ -540,7 +540,7 @@ def run_pool(
     return out
 
 
-def _pool_runs(plan: Plan, workers: int) -> Plan:
+def share_cores(plan: Plan, workers: int) -> Plan:
     """Runs side by side on the CPU cores: each gets its share of torch threads (unless the
     command line sets torch_threads), since oversubscribed OpenMP threads slow every run."""
     threads = max(1, _cpu_count() // workers)
@@ -875,7 +875,7 @@ def main(argv: Sequence[str]) -> None:
         with StopRequest() as stop:
             if args.launcher == "pool":
                 workers = args.workers or _cpu_count()
-                outcome = run_pool(_pool_runs(the_plan, workers), workers, run_process, stop=stop)
+                outcome = run_pool(share_cores(the_plan, workers), workers, run_process, stop=stop)
             else:
                 outcome = run_pool(the_plan, 1, run_process, logs=False, stop=stop)
         code = _report(the_plan, outcome)
