@@ -36,9 +36,9 @@ from selfref import envs
 from selfref.agents import DDPG
 from selfref.agents.ddpg import Actor
 from selfref.errors import ConfigError, first_line
-from selfref.sr import SelfReference, SRConfig, make_agent, self_reference
-from selfref.sr.memory import archive_size
+from selfref.sr import SelfReference, SRConfig, self_reference
 from selfref.train.checkpoint import CHECKPOINT_NAME, read_checkpoint
+from selfref.train.workspace import run_agent
 from selfref.utils import (
     atomic_torch_save,
     atomic_write_text,
@@ -128,24 +128,8 @@ def load_teacher(run_dir: str | Path, device: torch.device) -> Teacher:
         )
     task = str(cfg.task)
     env = envs.make(task, int(cfg.seed), int(cfg.action_repeat))
-    sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
-    agent_cfg: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
     seed_steps = int(cfg.num_seed_frames) // int(cfg.action_repeat)
-    # The same construction as the run's (selfref.train.workspace.Workspace._build).
-    agent = make_agent(
-        str(cfg.agent.name),
-        env.obs_dim,
-        env.action_dim,
-        device,
-        dict(cfg.ddpg),
-        {k: v for k, v in agent_cfg.items() if k != "name"},
-        num_expl_steps=seed_steps,
-        sr_cfg=sr_cfg,
-        sr_archive=archive_size(
-            sr_cfg.window, int(cfg.replay.capacity), sr_cfg.D, env.max_episode_steps
-        ),
-        seed=int(cfg.seed),
-    )
+    agent = run_agent(cfg, env, device)  # the run's own construction
     try:
         agent.load_state_dict(ckpt["agent"])
     except (RuntimeError, KeyError) as exc:  # saved by a version with other networks

@@ -71,6 +71,29 @@ WRITE_ERRNOS = frozenset(
 INIT_DEFAULTS = {"critic": True, "critic_target": False, "method": True}
 
 
+def run_agent(cfg: DictConfig, env: envs.Env, device: torch.device) -> DDPG:
+    """The agent a run's config describes, freshly initialised: `Workspace` trains it, and
+    `selfref distill` loads a finished run's checkpoint into it."""
+    agent_cfg: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
+    sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
+    return make_agent(
+        str(cfg.agent.name),
+        env.obs_dim,
+        env.action_dim,
+        device,
+        dict(cfg.ddpg),
+        {k: v for k, v in agent_cfg.items() if k != "name"},
+        num_expl_steps=int(cfg.num_seed_frames) // int(cfg.action_repeat),
+        sr_cfg=sr_cfg,
+        # Every state a stored key id points to must stay readable while its transition can be
+        # sampled (see selfref.sr.memory).
+        sr_archive=archive_size(
+            sr_cfg.window, int(cfg.replay.capacity), sr_cfg.D, env.max_episode_steps
+        ),
+        seed=int(cfg.seed),
+    )
+
+
 # ------------------------------------------------------------------------------------- the loop
 class _EvaluationStopped(Exception):
     """A stop signal during an evaluation: the loop rolls it back and checkpoints."""
@@ -195,24 +218,7 @@ class Workspace:
                 raise ConfigError(
                     f"save_video: cannot render with MUJOCO_GL={backend}: {first_line(exc)}"
                 ) from None
-        agent_cfg: dict[str, Any] = OmegaConf.to_container(cfg.agent)  # type: ignore[assignment]
-        method_kwargs = {k: v for k, v in agent_cfg.items() if k != "name"}
-        self.agent: DDPG = make_agent(
-            self.agent_name,
-            self.env.obs_dim,
-            self.env.action_dim,
-            self.device,
-            dict(cfg.ddpg),
-            method_kwargs,
-            num_expl_steps=cfg.num_seed_frames // self.action_repeat,
-            sr_cfg=self.sr_cfg,
-            # Every state a stored key id points to must stay readable while its transition
-            # can be sampled (see selfref.sr.memory).
-            sr_archive=archive_size(
-                self.sr_cfg.window, cfg.replay.capacity, self.sr_cfg.D, self.env.max_episode_steps
-            ),
-            seed=cfg.seed,
-        )
+        self.agent: DDPG = run_agent(cfg, self.env, self.device)
         self.sr = self_reference(self.agent)
         self.sr_hook = None
         if self.sr is not None:
