@@ -479,3 +479,51 @@ def test_results_no_episode_can_have_are_unparseable_not_a_crash(tmp_path: Path)
     huge.write_text(good.read_text().replace("900.0", "1e308"))
     with pytest.raises(ValueError, match=r"'score' is 1e\+308 \(valid: a finite return"):
         report.parse_result(huge)
+
+
+def test_forgetting_table_has_an_all_tasks_row_pooling_the_runs(tmp_path: Path, capsys):
+    values = {"quadruped_walk": ([0.2, 0.4], [0.9, 0.7]), "quadruped_run": ([0.6, 0.8], [0.5, 0.3])}
+    for task, (kls, norms) in values.items():
+        for seed, (kl, norm) in enumerate(zip(kls, norms, strict=True)):
+            run = write_result(tmp_path, "rnd", True, task, seed, 600.0)
+            _edit_result(run, forgetting={"kl_mean": kl, "intr_return_norm": norm})
+    run_report(capsys, str(tmp_path))
+    rows = {r["task"]: r for r in read_csv(tmp_path / "report" / "forgetting.csv")}
+    assert set(rows) == {"quadruped_walk", "quadruped_run", "all (2 tasks)"}
+    # the four runs pooled, by hand: KL 0.5 ± std(0.2, 0.4, 0.6, 0.8) / 2 = 0.2582 / 2 = 0.129;
+    # norm 0.6 ± 0.2582 / 2
+    assert rows["all (2 tasks)"]["seeds"] == "4"
+    assert rows["all (2 tasks)"]["KL from pretrained"] == "0.5 ± 0.13"
+    assert rows["all (2 tasks)"]["norm. intrinsic return"] == "0.6 ± 0.13"
+
+
+def test_budget_curve_starts_from_ddpg_from_scratch(tmp_path: Path, capsys):
+    """The sample-efficiency figure: per SR setting, the IQM at 0 frames (DDPG from scratch)
+    and at each pretraining budget, the same IQM as the aggregate table's (and as a trimmed
+    mean computed by hand on the same runs × tasks)."""
+    tasks = ["quadruped_walk", "quadruped_run", "quadruped_stand", "quadruped_jump"]
+    rng = np.random.default_rng(0)
+    scores: dict[tuple[str, bool], np.ndarray] = {}
+    for agent, frames in (("ddpg", 0), ("rnd", 100_000)):
+        for sr in (False, True):
+            scores[agent, sr] = rng.uniform(100, 800, (3, len(tasks)))
+            for seed in range(3):
+                for t, task in enumerate(tasks):
+                    value = float(scores[agent, sr][seed, t])
+                    write_result(tmp_path, agent, sr, task, seed, value, frames=frames)
+    rep = build_report([tmp_path], reps=50, seed=SEED)
+    lines = report.plots.budget_lines(rep, "quadruped")
+    assert list(lines) == ["RND", "RND+SR"]
+    for label, points in lines.items():
+        sr = label.endswith("+SR")
+        assert [(a.group.agent, a.group.sr, a.group.pretrain_frames) for a in points] == [
+            ("ddpg", sr, 0),
+            ("rnd", sr, 100_000),
+        ]
+        for agent, a in zip(("ddpg", "rnd"), points, strict=True):
+            normed = np.sort((scores[agent, sr] / [EXPERT[t] for t in tasks]).ravel())
+            by_hand = normed[3:9].mean()  # 12 scores: the middle 50% are the 4th to 9th
+            assert a.point[0] == pytest.approx(by_hand)
+    run_report(capsys, str(tmp_path))
+    assert (tmp_path / "report" / "budgets_quadruped.png").stat().st_size > 0
+    assert "IQM vs pretraining frames" in (tmp_path / "report" / "report.md").read_text()

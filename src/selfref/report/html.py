@@ -11,6 +11,7 @@ from selfref.report.model import ISSUE_KINDS, MARKER, Report, scope_name
 from selfref.report.plots import (
     last_video,
     plot_aggregates,
+    plot_budgets,
     plot_profiles,
     plot_run_curves,
     plot_tasks,
@@ -99,6 +100,12 @@ def write_report(report: Report, out: Path) -> Path:
         files += made
         if made:
             plots.append((f"Aggregate metrics, {scope_name(scope)} (95% bootstrap CIs)", made[0]))
+    for scope in report.scopes:
+        made = plot_budgets(report, out, scope)
+        files += made
+        if made:
+            title = f"IQM vs pretraining frames, {scope_name(scope)} (95% bootstrap CIs)"
+            plots.append((title, made[0]))
     made = plot_profiles(report, out)
     files += made
     if made:

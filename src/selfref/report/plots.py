@@ -7,7 +7,15 @@ import math
 from pathlib import Path
 from typing import Any
 
-from selfref.report.model import METRICS, Group, Report, Result, scope_name
+from selfref.report.model import (
+    METRICS,
+    Aggregate,
+    Group,
+    Report,
+    Result,
+    frames_text,
+    scope_name,
+)
 
 
 def _colours(report: Report) -> dict[Group, tuple[float, float, float, float]]:
@@ -53,6 +61,65 @@ def plot_aggregates(report: Report, out: Path, scope: str) -> list[str]:
         xlabel_y_coordinate=-max(0.1, 1.5 / len(chosen)),  # ~0.55 in below the axes
     )
     files = _save(fig, out, f"aggregates_{scope}")
+    plt.close(fig)
+    return files
+
+
+def budget_lines(report: Report, scope: str) -> dict[str, list[Aggregate]]:
+    """The sample-efficiency curves (the paper's "pretraining steps vs performance"): per
+    method and SR setting, its aggregates in `scope` ordered by pretraining frames, starting
+    from the 0-frame point, which is DDPG from scratch with the same SR setting. Only lines with
+    two budgets or more."""
+    chosen = [a for a in report.aggregates if a.scope == scope]
+    scratch = {(a.group.sr, a.group.sr_mode, a.group.variant): a for a in chosen
+               if a.group.agent == "ddpg"}  # fmt: skip
+    lines: dict[str, list[Aggregate]] = {}
+    for agent in sorted({a.group.agent for a in chosen} - {"ddpg"}):
+        settings = {(a.group.sr, a.group.sr_mode, a.group.variant) for a in chosen
+                    if a.group.agent == agent}  # fmt: skip
+        for sr, mode, variant in sorted(settings, key=lambda s: (s[0], s[1] or "", s[2])):
+            setting = (sr, mode, variant)
+            own = [
+                a
+                for a in chosen
+                if a.group.agent == agent
+                and (a.group.sr, a.group.sr_mode, a.group.variant) == setting
+            ]
+            points = sorted(own, key=lambda a: a.group.pretrain_frames)
+            if (sr, mode, variant) in scratch:
+                points.insert(0, scratch[sr, mode, variant])
+            if len(points) >= 2:
+                label = Group(agent, sr, mode, 0, variant).label(with_frames=False)
+                lines[label] = points
+    return lines
+
+
+def plot_budgets(report: Report, out: Path, scope: str) -> list[str]:
+    """IQM (95% bootstrap CI) against pretraining frames, one line per method and SR setting;
+    the 0-frame point is DDPG from scratch (with SR for the SR lines). Nothing when no setting
+    has two budgets."""
+    import matplotlib.pyplot as plt
+
+    lines = budget_lines(report, scope)
+    if not lines:
+        return []
+    iqm = METRICS.index("IQM")
+    budgets = sorted({a.group.pretrain_frames for pts in lines.values() for a in pts})
+    fig, ax = plt.subplots(figsize=(5.0, 3.6))
+    for label, points in lines.items():
+        x = [budgets.index(a.group.pretrain_frames) for a in points]
+        y = [float(a.point[iqm]) for a in points]
+        low = [y_ - float(a.interval[0, iqm]) for a, y_ in zip(points, y, strict=True)]
+        high = [float(a.interval[1, iqm]) - y_ for a, y_ in zip(points, y, strict=True)]
+        sr = points[-1].group.sr
+        ax.errorbar(x, y, yerr=[low, high], marker="o", capsize=4, label=label,
+                    linestyle="-" if sr else "--", color="C3" if sr else "C0")  # fmt: skip
+    ax.set_xticks(range(len(budgets)), [frames_text(b) if b else "0" for b in budgets])
+    ax.set_xlabel("Pretraining frames (0: DDPG from scratch)")
+    ax.set_ylabel(f"IQM, expert-normalised ({scope_name(scope)})")
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False)
+    files = _save(fig, out, f"budgets_{scope}")
     plt.close(fig)
     return files
 

@@ -243,10 +243,20 @@ def forgetting_rows(report: Report) -> tuple[list[str], list[list[str]]]:
             cells.setdefault((r.group, r.task), []).append(r.forgetting)
     header = ["method", "task", "seeds", "KL from pretrained", "norm. intrinsic return"]
     rows = []
+    overall: dict[Group, list[dict[str, Any]]] = {}
     for (g, task), fs in sorted(cells.items(), key=lambda kv: (kv[0][1], kv[0][0].pair_key)):
-        kl = [f["kl_mean"] for f in fs if isinstance(f.get("kl_mean"), int | float)]
-        norm = [
-            f["intr_return_norm"] for f in fs if isinstance(f.get("intr_return_norm"), int | float)
-        ]
-        rows.append([report.labels[g], task, str(len(fs)), _mean_se(kl), _mean_se(norm)])
+        rows.append([report.labels[g], task, str(len(fs)), *_forgetting_cells(fs)])
+        overall.setdefault(g, []).extend(fs)
+    if len({task for _, task in cells}) > 1:  # every task of a setting: runs pooled
+        for g, fs in sorted(overall.items(), key=lambda kv: kv[0].pair_key):
+            tasks = len({task for gg, task in cells if gg == g})
+            rows.append([report.labels[g], f"all ({tasks} tasks)", str(len(fs)),
+                         *_forgetting_cells(fs)])  # fmt: skip
     return header, rows
+
+
+def _forgetting_cells(fs: list[dict[str, Any]]) -> list[str]:
+    """Mean ± standard error over the runs (seeds; in an `all` row, tasks × seeds)."""
+    kl = [f["kl_mean"] for f in fs if isinstance(f.get("kl_mean"), int | float)]
+    norm = [f["intr_return_norm"] for f in fs if isinstance(f.get("intr_return_norm"), int | float)]
+    return [_mean_se(kl), _mean_se(norm)]
