@@ -71,8 +71,11 @@ def test_bad_types_and_ranges_give_one_line_errors(args, bad, choices, capsys, t
         (["pretrain", "seed=${nope}"], "seed=${nope}: Interpolation key 'nope' not found"),
         (["finetune", "agent=ddpg", "ddpg.lr=${oc.env:SELFREF_NOPE}"],
          "ddpg.lr=${oc.env:SELFREF_NOPE}: KeyError raised while resolving interpolation"),
-        (["pretrain", "unknownkey=3"],
-         "Could not override 'unknownkey'. To append to your config use +unknownkey=3"),
+        (["pretrain", "unknownkey=3"], "unknown setting unknownkey; valid keys: action_repeat, "),
+        (["pretrain", "agent=rnd", "agent.foo=1"],
+         "unknown setting agent.foo for agent=rnd; valid keys: clip_val, lr, rep_dim, "
+         "reward_after_update, scale"),
+        (["finetune", "ddpg.hiden_dim=64"], "unknown setting ddpg.hiden_dim; valid keys: batch"),
     ],
 )  # fmt: skip
 def test_overrides_hydra_refuses_are_one_line_before_anything_is_made(
@@ -248,7 +251,7 @@ def test_demo_help_prints_usage_and_runs_nothing(capsys, tmp_path, monkeypatch):
     [
         ("--frames", "takes key=value overrides, not '--frames'"),
         ("sr.k=0", "sr.k=0 is invalid; valid values: integers >= 1"),
-        ("nosuchkey=1", "bad demo override: Could not override 'nosuchkey'"),
+        ("nosuchkey=1", "unknown setting nosuchkey; valid keys: action_repeat"),
         ("root_dir=${nope}", "bad demo override: Interpolation key 'nope' not found"),
     ],
 )

@@ -15,6 +15,7 @@ import tempfile
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,11 @@ def _override_error(exc: BaseException, context: str) -> ConfigError:
         parent = getattr(cause, "object_type", None)  # agent.*: the method's config
         agent = getattr(parent, "name", None) if isinstance(parent, type) else None
         return ConfigError(f"{key}={value!r} is invalid; {schema.valid_values(key, agent)}")
+    parent = getattr(cause, "object_type", None)
+    if isinstance(cause, ConfigAttributeError | ConfigKeyError) and key and is_dataclass(parent):
+        known = ", ".join(sorted(f.name for f in fields(parent) if f.name != "name"))
+        owner = f" for agent={parent.name}" if key.startswith("agent.") else ""  # type: ignore[attr-defined]
+        return ConfigError(f"unknown setting {key}{owner}; valid keys: {known}")
     lines = str(exc).strip().splitlines()
     hint = f" {lines[1]}" if len(lines) > 1 and lines[1].startswith("To append") else ""
     return ConfigError(f"{context}: {first_line(exc)}{hint}")
