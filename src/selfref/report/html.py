@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import base64
 import html
+from dataclasses import dataclass
 from pathlib import Path
 
 from selfref.errors import ConfigError
-from selfref.report.model import ISSUE_KINDS, MARKER, Report, scope_name
+from selfref.report.model import ISSUE_KINDS, MARKER, Report, Result, scope_name
 from selfref.report.plots import (
     last_video,
     plot_aggregates,
@@ -73,82 +74,80 @@ img{max-width:100%;margin:1em 0}code{background:#f4f4f4}
 .run{display:flex;gap:1em;align-items:center}.run img{max-width:420px}"""
 
 
-def write_report(report: Report, out: Path) -> Path:
-    """All files of the report under `out`; returns the HTML page."""
-    import matplotlib
+@dataclass
+class _Tables:
+    score: tuple[list[str], list[list[str]]]
+    aggregate: tuple[list[str], list[list[str]]]
+    forgetting: tuple[list[str], list[list[str]]]
 
-    matplotlib.use("Agg")
-    _prepare_out(out)
-    files: list[str] = []
 
-    score_header, score_table = score_rows(report)
-    agg_header, agg_table = aggregate_rows(report)
-    (out / "scores.md").write_text(markdown_table(score_header, score_table))
+def _write_tables(report: Report, out: Path, files: list[str]) -> _Tables:
+    tables = _Tables(score_rows(report), aggregate_rows(report), forgetting_rows(report))
+    (out / "scores.md").write_text(markdown_table(*tables.score))
     (out / "scores.tex").write_text(scores_latex(report))
     scores_csv(report, out / "scores.csv")
     files += ["scores.md", "scores.tex", "scores.csv"]
     if report.aggregates:
-        (out / "aggregates.md").write_text(markdown_table(agg_header, agg_table))
+        (out / "aggregates.md").write_text(markdown_table(*tables.aggregate))
         (out / "aggregates.tex").write_text(aggregates_latex(report))
         aggregates_csv(report, out / "aggregates.csv")
         profiles_csv(report, out / "profiles.csv")
         files += ["aggregates.md", "aggregates.tex", "aggregates.csv", "profiles.csv"]
-
-    plots: list[tuple[str, str]] = []  # (title, png)
-    for scope in report.scopes:
-        made = plot_aggregates(report, out, scope)
-        files += made
-        if made:
-            plots.append((f"Aggregate metrics, {scope_name(scope)} (95% bootstrap CIs)", made[0]))
-    for scope in report.scopes:
-        made = plot_budgets(report, out, scope)
-        files += made
-        if made:
-            title = f"IQM vs pretraining frames, {scope_name(scope)} (95% bootstrap CIs)"
-            plots.append((title, made[0]))
-    made = plot_profiles(report, out)
-    files += made
-    if made:
-        plots.append(("Performance profiles (95% bootstrap bands)", made[0]))
-    made = plot_tasks(report, out)
-    files += made
-    plots.append(("Per-task scores, SR vs no SR (mean ± standard error)", made[0]))
-
-    runs_with_video = plot_run_curves(report, out)
-    files += [f for _, png, mp4 in runs_with_video for f in (png, mp4)]
-
-    forget_header, forget_table = forgetting_rows(report)
-    if forget_table:
-        (out / "forgetting.md").write_text(markdown_table(forget_header, forget_table))
-        write_csv(out / "forgetting.csv", forget_header, forget_table)
+    if tables.forgetting[1]:
+        (out / "forgetting.md").write_text(markdown_table(*tables.forgetting))
+        write_csv(out / "forgetting.csv", *tables.forgetting)
         files += ["forgetting.md", "forgetting.csv"]
+    return tables
 
+
+def _write_plots(report: Report, out: Path, files: list[str]) -> list[tuple[str, str]]:
+    """Every figure; returns (title, png) of those the pages show."""
+    plots: list[tuple[str, str]] = []
+
+    def add(title: str, made: list[str]) -> None:
+        files.extend(made)
+        if made:
+            plots.append((title, made[0]))
+
+    for scope in report.scopes:
+        name = scope_name(scope)
+        add(f"Aggregate metrics, {name} (95% bootstrap CIs)", plot_aggregates(report, out, scope))
+    for scope in report.scopes:
+        title = f"IQM vs pretraining frames, {scope_name(scope)} (95% bootstrap CIs)"
+        add(title, plot_budgets(report, out, scope))
+    add("Performance profiles (95% bootstrap bands)", plot_profiles(report, out))
+    add("Per-task scores, SR vs no SR (mean ± standard error)", plot_tasks(report, out))
+    return plots
+
+
+def _markdown(report: Report, method: str, tables: _Tables, plots: list[tuple[str, str]]) -> str:
     issues = issue_lines(report)
     inputs = ", ".join(f"`{d}`" for d in report.dirs)
-    method = (
-        f"Expert-normalised scores; rliable stratified bootstrap, {report.reps} repetitions, "
-        f"seed {report.seed}; optimality gap with γ = 1. Per-task table: mean ± standard error "
-        "(sample std, ddof = 1, / √n) of the raw score over seeds."
-    )
-
     md = ["# selfref report", "", f"Inputs: {inputs}", "", method, ""]
     md += [f"- {n}" for n in report.notes] + [""]
     md += ["## Missing or partial", ""]
     md += [f"- {line}" for line in issues] if issues else ["None."]
     md += ["", "## Aggregates", ""]
-    md += [markdown_table(agg_header, agg_table)] if agg_table else ["No normalised tasks.", ""]
-    md += ["## Per-task scores", "", markdown_table(score_header, score_table)]
-    if forget_table:
-        md += [
-            "## Policy change during finetuning",
-            "",
-            markdown_table(forget_header, forget_table),
-        ]
+    md += (
+        [markdown_table(*tables.aggregate)] if tables.aggregate[1] else ["No normalised tasks.", ""]
+    )
+    md += ["## Per-task scores", "", markdown_table(*tables.score)]
+    if tables.forgetting[1]:
+        md += ["## Policy change during finetuning", "", markdown_table(*tables.forgetting)]
     md += ["## Plots", ""]
     md += [f"![{title}]({png})\n" for title, png in plots]
-    (out / "report.md").write_text("\n".join(md))
-    files.append("report.md")
+    return "\n".join(md)
 
+
+def _page(
+    report: Report,
+    method: str,
+    tables: _Tables,
+    plots: list[tuple[str, str]],
+    runs_with_video: list[tuple[Result, str, str]],
+    out: Path,
+) -> str:
+    issues = issue_lines(report)
     page = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8"><title>selfref report</title>',
@@ -164,15 +163,12 @@ def write_report(report: Report, out: Path) -> Path:
         if issues
         else "<p>None.</p>",
         "<h2>Aggregates</h2>",
-        html_table(agg_header, agg_table) if agg_table else "<p>No normalised tasks.</p>",
+        html_table(*tables.aggregate) if tables.aggregate[1] else "<p>No normalised tasks.</p>",
         "<h2>Per-task scores</h2>",
-        html_table(score_header, score_table),
+        html_table(*tables.score),
     ]
-    if forget_table:
-        page += [
-            "<h2>Policy change during finetuning</h2>",
-            html_table(forget_header, forget_table),
-        ]
+    if tables.forgetting[1]:
+        page += ["<h2>Policy change during finetuning</h2>", html_table(*tables.forgetting)]
     page += ["<h2>Plots</h2>"]
     for title, png in plots:
         page += [f"<h3>{html.escape(title)}</h3>", _embed(out / png)]
@@ -188,7 +184,28 @@ def write_report(report: Report, out: Path) -> Path:
                 "</div>",
             ]
     page.append("</body></html>")
-    (out / "report.html").write_text("\n".join(page) + "\n")
+    return "\n".join(page) + "\n"
+
+
+def write_report(report: Report, out: Path) -> Path:
+    """All files of the report under `out`; returns the HTML page."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    _prepare_out(out)
+    files: list[str] = []
+    tables = _write_tables(report, out, files)
+    plots = _write_plots(report, out, files)
+    runs_with_video = plot_run_curves(report, out)
+    files += [f for _, png, mp4 in runs_with_video for f in (png, mp4)]
+    method = (
+        f"Expert-normalised scores; rliable stratified bootstrap, {report.reps} repetitions, "
+        f"seed {report.seed}; optimality gap with γ = 1. Per-task table: mean ± standard error "
+        "(sample std, ddof = 1, / √n) of the raw score over seeds."
+    )
+    (out / "report.md").write_text(_markdown(report, method, tables, plots))
+    files.append("report.md")
+    (out / "report.html").write_text(_page(report, method, tables, plots, runs_with_video, out))
     files.append("report.html")
     (out / MARKER).write_text("\n".join(files) + "\n")
     return out / "report.html"
