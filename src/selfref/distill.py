@@ -298,6 +298,51 @@ def student_policy(student: Actor, meta: dict[str, np.ndarray], device: torch.de
     return act
 
 
+def evaluate_both(
+    teacher: Teacher, student: Actor, episodes: int, env_seed: int, device: torch.device
+) -> dict[str, Evaluation]:
+    """Teacher and student on the same episodes: one fresh env each, seeded alike, and one meta
+    for all episodes, as the run's own evaluation draws it."""
+    agent = teacher.agent
+    meta = agent.method.init_meta() if agent.method is not None else {}
+    repeat = int(teacher.cfg.action_repeat)
+    evals = {
+        "teacher": evaluate(
+            teacher_policy(teacher, meta), envs.make(teacher.task, env_seed, repeat), episodes
+        ),
+        "student": evaluate(
+            student_policy(student, meta, device),
+            envs.make(teacher.task, env_seed, repeat),
+            episodes,
+        ),
+    }
+    same = all(
+        np.array_equal(a, b)
+        for a, b in zip(evals["teacher"].first_obs, evals["student"].first_obs, strict=True)
+    )
+    if not same:  # a broken env seeding would make the comparison meaningless
+        raise RuntimeError("teacher and student were evaluated on different episodes")
+    return evals
+
+
+def save_student(path: Path, teacher: Teacher, student: Actor) -> None:
+    """The student's weights and what `make_student` needs to rebuild it."""
+    agent = teacher.agent
+    atomic_torch_save(
+        {
+            "format": STUDENT_FORMAT,
+            "task": teacher.task,
+            "obs_dim": agent.obs_dim,
+            "action_dim": agent.action_dim,
+            "hidden_dim": agent.hidden_dim,
+            "skill_dim": agent.skill_dim,
+            "teacher_run": str(teacher.run_dir.resolve()),
+            "actor": {k: v.cpu() for k, v in student.state_dict().items()},
+        },
+        path,
+    )
+
+
 # ----------------------------------------------------------------------------------- the command
 def _check_settings(epochs: int, lr: float, batch_size: int, episodes: int) -> None:
     for name, value in (("epochs", epochs), ("batch_size", batch_size), ("episodes", episodes)):
@@ -363,29 +408,9 @@ def distill(
     with torch.no_grad():
         fit = F.mse_loss(student(data.obs, data.skill), data.target).item()
 
-    # One meta for all evaluation episodes, as the run's own evaluation draws it.
-    meta = agent.method.init_meta() if agent.method is not None else {}
     cfg = teacher.cfg
     env_seed = int(cfg.seed) + 10_000 if eval_seed is None else eval_seed
-    action_repeat = int(cfg.action_repeat)
-    evals = {
-        "teacher": evaluate(
-            teacher_policy(teacher, meta),
-            envs.make(teacher.task, env_seed, action_repeat),
-            episodes,
-        ),
-        "student": evaluate(
-            student_policy(student, meta, dev),
-            envs.make(teacher.task, env_seed, action_repeat),
-            episodes,
-        ),
-    }
-    same = all(
-        np.array_equal(a, b)
-        for a, b in zip(evals["teacher"].first_obs, evals["student"].first_obs, strict=True)
-    )
-    if not same:  # a broken env seeding would make the comparison meaningless
-        raise RuntimeError("teacher and student were evaluated on different episodes")
+    evals = evaluate_both(teacher, student, episodes, env_seed, dev)
     teacher_return = float(np.mean(evals["teacher"].returns))
     student_return = float(np.mean(evals["student"].returns))
     percent = 100.0 * student_return / teacher_return if teacher_return != 0 else None
@@ -427,19 +452,7 @@ def distill(
         "student_weights": str(student_path.resolve()),
         "seconds": round(time.perf_counter() - started, 1),
     }
-    atomic_torch_save(
-        {
-            "format": STUDENT_FORMAT,
-            "task": teacher.task,
-            "obs_dim": agent.obs_dim,
-            "action_dim": agent.action_dim,
-            "hidden_dim": agent.hidden_dim,
-            "skill_dim": agent.skill_dim,
-            "teacher_run": str(run.resolve()),
-            "actor": {k: v.cpu() for k, v in student.state_dict().items()},
-        },
-        student_path,
-    )
+    save_student(student_path, teacher, student)
     atomic_write_text(result_path, json.dumps(summary, indent=2) + "\n")
     pct = "n/a" if percent is None else f"{percent:.1f}%"
     say(
