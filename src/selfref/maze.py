@@ -728,25 +728,16 @@ def run_all(
 
 
 # ------------------------------------------------------------------------------------- main
-def run(plan: Plan) -> dict[str, list[Path]]:
-    """Every run, figure and table; returns the written files by figure."""
-    from selfref.envs import point_mass_maze
-    from selfref.train.workspace import Workspace
-
-    plan.validate()
-    # Refuse bad pass-through overrides before the first hour of training, not after it.
-    grid = sweep.plan(GRID, plan.sweep_overrides())
-    for run in grid.runs[:2]:  # one without SR, one with
-        probe = compose("pretrain", list(run.overrides))
-        Workspace(probe, probe.run_dir)  # checks the config; builds nothing
-
+def coverage_figures(
+    plan: Plan, runs: dict[tuple[bool, int], Path]
+) -> tuple[pd.DataFrame, dict[str, list[Path]]]:
+    """coverage.csv, the coverage figure and the visitation joint plots, from each pretraining
+    run's visited positions."""
     seeds = list(range(plan.seeds))
-    runs, finetune_dir = run_all(plan)
     visited = {
         (method_label(plan.agent, sr), seed): load_visited(run_dir)
         for (sr, seed), run_dir in runs.items()
     }
-
     frames = quarters(plan.frames)
     out: dict[str, list[Path]] = {}
     table = coverage_table(visited, frames)
@@ -765,17 +756,25 @@ def run(plan: Plan) -> dict[str, list[Path]]:
         for sr in (False, True)
     }
     out["visitation"] = plot_visitation(positions, plan.out / "visitation")
+    return table, out
+
+
+def query_figures(plan: Plan, pretrain_dir: Path, finetune_dir: Path) -> dict[str, list[Path]]:
+    """The query module along an evaluation episode, after pretraining and after finetuning
+    (the first seed's SR run, restored from its final checkpoints)."""
+    from selfref.envs import point_mass_maze
 
     name = display_name(method_label(plan.agent, True))
-    for phase, run_dir in (("pretrain", runs[True, seeds[0]]), ("finetune", finetune_dir)):
+    out: dict[str, list[Path]] = {}
+    for phase, run_dir in (("pretrain", pretrain_dir), ("finetune", finetune_dir)):
         ws = restore_workspace(run_dir)
-        trace = trace_queries(ws, seeds[0] + 20_000)
+        trace = trace_queries(ws, 20_000)
         where = (
             f"after {plan.frames:,} reward-free frames"
             if phase == "pretrain"
             else f"finetuned {plan.finetune_frames:,} frames on {plan.task}"
         )
-        trace.label = f"Query module, {phase}: {name} seed {seeds[0]}, {where}"
+        trace.label = f"Query module, {phase}: {name} seed 0, {where}"
         if phase == "finetune":
             trace.target = point_mass_maze.TARGETS[plan.task[len(DOMAIN) + 1 :]]
         else:
@@ -783,14 +782,16 @@ def run(plan: Plan) -> dict[str, list[Path]]:
         out[f"queries_{phase}"] = [
             plot_queries(trace, plan.out / f"queries_{phase}.png", plan.panels)
         ]
+    return out
 
-    summary = summarize(table)
+
+def print_summary(table: pd.DataFrame) -> None:
     print(
         "\nselfref maze: coverage, normalised visitation entropy and the far "
         f"({FAR_ROOM.replace('_', '-')}) room's coverage (mean ± s.e. over seeds)"
     )
     far = f"room_{FAR_ROOM}"
-    for row in summary.to_dict("records"):
+    for row in summarize(table).to_dict("records"):
         print(
             f"  {display_name(str(row['method'])):>10}  {int(row['frames']):>8,} frames  "
             + "  ".join(
@@ -798,31 +799,38 @@ def run(plan: Plan) -> dict[str, list[Path]]:
                 for name, col in (("coverage", "coverage"), ("entropy", "entropy"), ("far", far))
             )
         )
+
+
+def _shown(path: Path) -> str:
+    """Relative to the working directory when inside it."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def run(plan: Plan) -> dict[str, list[Path]]:
+    """Every run, figure and table; returns the written files by figure."""
+    from selfref.train.workspace import Workspace
+
+    plan.validate()
+    # Refuse bad pass-through overrides before the first hour of training, not after it.
+    grid = sweep.plan(GRID, plan.sweep_overrides())
+    for run in grid.runs[:2]:  # one without SR, one with
+        probe = compose("pretrain", list(run.overrides))
+        Workspace(probe, probe.run_dir)  # checks the config; builds nothing
+
+    runs, finetune_dir = run_all(plan)
+    table, out = coverage_figures(plan, runs)
+    out.update(query_figures(plan, runs[True, 0], finetune_dir))
+    print_summary(table)
     print("selfref maze: written")
     for paths in out.values():
         for path in paths:
             print(f"  {path}")
-
-    def shown(path: Path) -> str:  # relative to the working directory when inside it
-        try:
-            return str(path.resolve().relative_to(Path.cwd().resolve()))
-        except ValueError:
-            return str(path)
-
-    (plan.out / "maze_runs.json").write_text(
-        json.dumps(
-            {
-                "pretrain": {
-                    f"{method_label(plan.agent, sr)}/seed{s}": shown(p)
-                    for (sr, s), p in runs.items()
-                },
-                "finetune": shown(finetune_dir),
-                "overrides": plan.extra,
-            },
-            indent=2,
-        )
-        + "\n"
-    )
+    pretrain = {f"{method_label(plan.agent, sr)}/seed{s}": _shown(p) for (sr, s), p in runs.items()}
+    listing = {"pretrain": pretrain, "finetune": _shown(finetune_dir), "overrides": plan.extra}
+    (plan.out / "maze_runs.json").write_text(json.dumps(listing, indent=2) + "\n")
     return out
 
 

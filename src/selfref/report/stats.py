@@ -90,6 +90,58 @@ def _seeds_text(seeds: Sequence[int]) -> str:
     return ", ".join(str(s) for s in sorted(seeds))
 
 
+def _one_per_seed(found: list[Result], issues: list[Issue]) -> list[Result]:
+    """One result per (group, task, seed): a second one is listed, not averaged in."""
+    results: list[Result] = []
+    kept: dict[tuple[Group, str, int], Result] = {}
+    for r in found:
+        key = (r.group, r.task, r.seed)
+        if key in kept:
+            issues.append(
+                Issue(
+                    "duplicate",
+                    str(r.path),
+                    f"same method, task and seed as {kept[key].path}; left out (results written "
+                    "before result.json recorded run_name share a method setting when they "
+                    "differ only in SR settings other than the mode)",
+                )
+            )
+            continue
+        kept[key] = r
+        results.append(r)
+    return results
+
+
+def _coverage_issues(
+    groups: list[Group],
+    tasks: list[str],
+    stats: dict[tuple[Group, str], TaskStat],
+    labels: dict[Group, str],
+) -> list[Issue]:
+    """Missing tasks and thin cells, against what the other groups have."""
+    issues = []
+    for g in groups:
+        missing = [t for t in tasks if (g, t) not in stats]
+        if missing:
+            issues.append(Issue("missing", labels[g], "no results on " + ", ".join(missing)))
+    for t in tasks:
+        have = [stats[(g, t)] for g in groups if (g, t) in stats]
+        most = max(s.n for s in have)
+        every = {sd for s in have for sd in s.seeds}
+        for s in have:
+            if s.n < most:
+                lacking = sorted(every - set(s.seeds))
+                issues.append(
+                    Issue(
+                        "partial",
+                        f"{labels[s.group]} on {t}",
+                        f"{s.n} seed(s) where other methods have up to {most}; "
+                        f"missing seeds {_seeds_text(lacking)}",
+                    )
+                )
+    return issues
+
+
 def build_report(
     dirs: Sequence[Path], reps: int = DEFAULT_REPS, seed: int = 0, exclude: Path | None = None
 ) -> Report:
@@ -109,25 +161,7 @@ def build_report(
         extra = f" ({unreadable} unparseable)" if unreadable else ""
         raise ConfigError(f"no usable result.json under {where}{extra}")
 
-    # One result per (group, task, seed): a second one is listed, not averaged in.
-    results: list[Result] = []
-    kept: dict[tuple[Group, str, int], Result] = {}
-    for r in found:
-        key = (r.group, r.task, r.seed)
-        if key in kept:
-            issues.append(
-                Issue(
-                    "duplicate",
-                    str(r.path),
-                    f"same method, task and seed as {kept[key].path}; left out (results written "
-                    "before result.json recorded run_name share a method setting when they "
-                    "differ only in SR settings other than the mode)",
-                )
-            )
-            continue
-        kept[key] = r
-        results.append(r)
-
+    results = _one_per_seed(found, issues)
     groups = sorted({r.group for r in results}, key=lambda g: g.table_key)
     budgets = sorted({g.pretrain_frames for g in groups if g.pretrain_frames > 0})
     labels = {g: g.label(with_frames=len(budgets) > 1) for g in groups}
@@ -157,27 +191,7 @@ def build_report(
     if pretrain:
         notes.append(f"Skipped {pretrain} pretraining run(s) (summary.json, not finetune results).")
 
-    # Missing tasks and thin cells, against what the other groups have.
-    for g in groups:
-        missing = [t for t in tasks if (g, t) not in stats]
-        if missing:
-            issues.append(Issue("missing", labels[g], "no results on " + ", ".join(missing)))
-    for t in tasks:
-        have = [stats[(g, t)] for g in groups if (g, t) in stats]
-        most = max(s.n for s in have)
-        every = {sd for s in have for sd in s.seeds}
-        for s in have:
-            if s.n < most:
-                lacking = sorted(every - set(s.seeds))
-                issues.append(
-                    Issue(
-                        "partial",
-                        f"{labels[s.group]} on {t}",
-                        f"{s.n} seed(s) where other methods have up to {most}; "
-                        f"missing seeds {_seeds_text(lacking)}",
-                    )
-                )
-
+    issues += _coverage_issues(groups, tasks, stats, labels)
     report = Report(
         dirs=dirs,
         reps=reps,
