@@ -1,0 +1,72 @@
+"""Copy the small outputs of finished runs into the repository, and count them.
+
+    python scripts/collect_runs.py /work/runs/efficiency/efficiency_quadruped \
+        results/efficiency_quadruped/runs --expect 54
+
+A run is finished when its `summary.json` (pretraining) or `result.json` (finetuning) exists.
+Its small files (that marker, `config.yaml`, `train.csv`, `eval.csv`) are copied to the same
+path below the destination; snapshots, checkpoints, replay, logs and videos never are. A run
+already collected is copied again only if its marker changed. `COUNT.md` in the destination
+says how many runs are finished, per stage directory, out of `--expect`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import shutil
+import sys
+from collections import Counter
+from pathlib import Path
+
+SMALL = ("summary.json", "result.json", "config.yaml", "train.csv", "eval.csv")
+MARKERS = ("summary.json", "result.json")
+
+
+def finished_runs(root: Path) -> list[Path]:
+    return sorted(
+        p.parent for name in MARKERS for p in root.rglob(name) if "sweep_logs" not in p.parts
+    )
+
+
+def collect(root: Path, dest: Path) -> tuple[list[Path], list[Path]]:
+    """Returns (all finished runs, the ones copied now), as paths relative to `root`."""
+    runs, copied = [], []
+    for run in finished_runs(root):
+        rel = run.relative_to(root)
+        runs.append(rel)
+        target = dest / rel
+        marker = next(run / m for m in MARKERS if (run / m).exists())
+        if (target / marker.name).exists() and filecmp.cmp(marker, target / marker.name, False):
+            continue
+        target.mkdir(parents=True, exist_ok=True)
+        for name in SMALL:
+            if (run / name).exists():
+                shutil.copy2(run / name, target / name)
+        copied.append(rel)
+    return runs, copied
+
+
+def main(argv: list[str]) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("root", type=Path, help="the runs' directory (below root_dir)")
+    p.add_argument("dest", type=Path, help="where their small outputs go, e.g. results/<grid>/runs")
+    p.add_argument("--expect", type=int, default=None, help="the grid's number of runs")
+    args = p.parse_args(argv)
+    if not args.root.is_dir():
+        sys.exit(f"collect_runs: error: {args.root} is not a directory")
+    runs, copied = collect(args.root, args.dest)
+    stages = Counter(r.parts[0] for r in runs)
+    total = f" of {args.expect}" if args.expect else ""
+    lines = [f"# Finished runs: {len(runs)}{total}", ""]
+    lines += [f"- `{stage}/`: {n}" for stage, n in sorted(stages.items())]
+    lines += ["", *(f"    {r}" for r in runs), ""]
+    args.dest.mkdir(parents=True, exist_ok=True)
+    (args.dest / "COUNT.md").write_text("\n".join(lines))
+    print(f"collect_runs: {len(runs)}{total} finished, {len(copied)} copied now")
+    for r in copied:
+        print(f"  {r}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
