@@ -159,6 +159,7 @@ def test_sigint_during_an_evaluation_redoes_it_and_ends_with_the_same_result(
     _assert_same_tensors(ca["agent"]["critic"], cb["agent"]["critic"])
 
 
+@pytest.mark.slow  # a real process and signal (~20 s); the in-process SIGTERM/SIGINT tests stay
 def test_a_real_process_stops_with_one_line_and_resumes(tmp_path):
     args = [sys.executable, "-m", "selfref", *("pretrain", *PRE), "num_train_frames=3000",
             "snapshots=[3000]", f"root_dir={tmp_path}"]  # fmt: skip

@@ -262,9 +262,9 @@ class Crash(Exception):
     pass
 
 
-def compare_sr_runs(a: Path, b: Path) -> None:
-    sa = torch.load(a / "snapshots/snapshot_3000.pt", weights_only=True)["state"]
-    sb = torch.load(b / "snapshots/snapshot_3000.pt", weights_only=True)["state"]
+def compare_sr_runs(a: Path, b: Path, frames: int = 3000, episode: int = 1000) -> None:
+    sa = torch.load(a / f"snapshots/snapshot_{frames}.pt", weights_only=True)["state"]
+    sb = torch.load(b / f"snapshots/snapshot_{frames}.pt", weights_only=True)["state"]
     for part in ("actor", "critic"):
         for k, v in sa[part].items():
             assert torch.equal(v, sb[part][k]), f"{part}.{k} differs after resume"
@@ -273,18 +273,32 @@ def compare_sr_runs(a: Path, b: Path) -> None:
     for k in ("states", "ids", "episode_last", "traj_start"):
         assert torch.equal(sa["sr"]["memory"][k], sb["sr"]["memory"][k]), k
     ta, tb = (timing_free(pd.read_csv(r / "train.csv")) for r in (a, b))
-    assert ta["frame"].tolist() == [1000, 2000, 3000]
+    assert ta["frame"].tolist() == list(range(episode, frames + 1, episode))
     pd.testing.assert_frame_equal(ta, tb)
 
 
-def test_resume_with_sr_is_bit_identical(tmp_path, monkeypatch, capsys):
-    """A query-mode SR pretrain that dies right after its first checkpoint (episode 0 was a
-    query episode and left a partly filled PPO rollout; episode 1 queries with the state, 2 with
-    the module again) resumes to the same snapshot and logs as an uninterrupted run."""
-    ref = compose_cfg("pretrain", [*RESUME, f"root_dir={tmp_path / 'ref'}"])
+#: RESUME on the fake environment: 50-step episodes, a checkpoint after 5 of them, when the
+#: query episodes 0, 2 and 4 have filled 150 steps of 32-step PPO rollouts (22 of the next).
+FAKE_RESUME = [
+    "agent=rnd",
+    f"domain={MAZE}",
+    "num_train_frames=1500",
+    "snapshots=[1500]",
+    "checkpoint_every_frames=500",
+    "agent.rep_dim=16",
+    *TINY,
+    *FAKE_SR,
+]
+
+
+def test_resume_with_sr_is_bit_identical(tmp_path, monkeypatch, capsys, fake_env):
+    """A query-mode SR pretrain that dies right after its first checkpoint (a query episode
+    left a partly filled PPO rollout; episodes alternate between querying with the module and
+    with the state) resumes to the same snapshot and logs as an uninterrupted run."""
+    ref = compose_cfg("pretrain", [*FAKE_RESUME, f"root_dir={tmp_path / 'ref'}"])
     Workspace(ref, ref.run_dir).run()
 
-    cfg = compose_cfg("pretrain", [*RESUME, f"root_dir={tmp_path / 'crashed'}"])
+    cfg = compose_cfg("pretrain", [*FAKE_RESUME, f"root_dir={tmp_path / 'crashed'}"])
     original = Workspace.save_checkpoint
     rollout_filled: list[int] = []
 
@@ -293,17 +307,16 @@ def test_resume_with_sr_is_bit_identical(tmp_path, monkeypatch, capsys):
         rollout_filled.append(self.sr.query.filled)
         raise Crash
 
-    monkeypatch.setattr(Workspace, "save_checkpoint", save_then_crash)
-    with pytest.raises(Crash):
+    with monkeypatch.context() as patched, pytest.raises(Crash):  # the fake env stays
+        patched.setattr(Workspace, "save_checkpoint", save_then_crash)
         Workspace(cfg, cfg.run_dir).run()
-    monkeypatch.undo()
     run = Path(cfg.run_dir)
     assert (run / "checkpoint.pt").exists() and not (run / "summary.json").exists()
-    assert 0 < rollout_filled[0] < 128  # a partial rollout is in the checkpoint
+    assert 0 < rollout_filled[0] < 32  # a partial rollout is in the checkpoint
     capsys.readouterr()
     Workspace(cfg, cfg.run_dir).run()
     assert "resuming from" in capsys.readouterr().out
-    compare_sr_runs(Path(ref.run_dir), run)
+    compare_sr_runs(Path(ref.run_dir), run, frames=1500, episode=100)
 
 
 @pytest.mark.slow
