@@ -165,6 +165,8 @@ def test_each_setting_is_declared_once_in_its_config(name):
     method = METHODS[name](OBS, ACT, hidden_dim=16)
     assert type(method.cfg) is METHOD_CONFIGS[name]
     assert asdict(method.cfg) == composed_agent(name)
-    with pytest.raises(ConfigError, match=rf"unknown {name} setting 'no_such_key'; valid: \w"):
+    with pytest.raises(
+        ConfigError, match=rf"unknown setting agent.no_such_key for agent={name}; valid keys: \w"
+    ):
         METHODS[name](OBS, ACT, hidden_dim=16, no_such_key=1)
     assert set(METHOD_CONFIGS) == {"ddpg", *METHODS}

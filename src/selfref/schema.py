@@ -351,6 +351,20 @@ class MethodConfig:
         for key, rule in _rules(type(self)).items():
             _check_value(f"agent.{key}", getattr(self, key), rule)
 
+    def with_settings(self, settings: Mapping[str, Any]) -> MethodConfig:
+        """This config with `settings` replaced, checked: an unknown key or a value out of
+        range is one line (the CLI's and a method constructor's alike)."""
+        known = {f.name for f in fields(self)} - {"name"}
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise ConfigError(
+                f"unknown setting agent.{unknown[0]} for agent={self.name}; valid keys: "
+                + ", ".join(sorted(known))
+            )
+        cfg = replace(self, **settings) if settings else self
+        cfg.validate()
+        return cfg
+
 
 @dataclass
 class ICMConfig(MethodConfig):
@@ -648,13 +662,4 @@ def method_config(agent: Any) -> MethodConfig:
     if name not in METHOD_CONFIGS:
         valid = ", ".join(METHOD_CONFIGS)
         raise ConfigError(f"unknown agent {name!r}; valid choices: {valid}")
-    cls = METHOD_CONFIGS[name]
-    known = {f.name for f in fields(cls)} - {"name"}
-    unknown = sorted(set(settings) - known)  # type: ignore[arg-type]
-    if unknown:
-        raise ConfigError(
-            f"unknown agent.{unknown[0]} for agent={name}; valid keys: {', '.join(sorted(known))}"
-        )
-    cfg = cls(**settings)  # type: ignore[arg-type]
-    cfg.validate()
-    return cfg
+    return METHOD_CONFIGS[name]().with_settings(settings)  # type: ignore[arg-type]

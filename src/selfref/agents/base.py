@@ -8,7 +8,6 @@ Methods without skills inherit no-op hooks.
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
@@ -17,7 +16,6 @@ from torch import Tensor, nn
 
 if TYPE_CHECKING:
     from selfref.envs import TimeStep
-from selfref.errors import ConfigError
 from selfref.replay import Batch, ReplayBuffer
 from selfref.schema import MethodConfig
 
@@ -28,16 +26,7 @@ C = TypeVar("C", bound=MethodConfig)
 def settings(kind: type[C], cfg: C | None, overrides: dict[str, Any]) -> C:
     """A method's settings: its config (the defaults when None) with keyword overrides, checked
     (`MethodConfig.validate`). Each value is declared once, in `selfref.schema`."""
-    cfg = kind() if cfg is None else cfg
-    known = {f.name for f in fields(kind)} - {"name"}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ConfigError(
-            f"unknown {cfg.name} setting {unknown[0]!r}; valid: {', '.join(sorted(known))}"
-        )
-    cfg = replace(cfg, **overrides) if overrides else cfg
-    cfg.validate()
-    return cfg
+    return (kind() if cfg is None else cfg).with_settings(overrides)  # type: ignore[return-value]
 
 
 class URLMethod(nn.Module):
