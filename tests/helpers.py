@@ -64,9 +64,12 @@ def assert_shares_no_parameters(a: torch.nn.Module, b: torch.nn.Module) -> None:
 def assert_critic_step_leaves_method_grads(agent, method, batch: Batch, step: int = 10) -> None:
     """The critic's step (on the method's reward for `batch`) leaves no gradient in the method's
     parameters beyond what the method's own step left there."""
-    grads = [p.grad.clone() for p in method.parameters()]
+    grads = [None if p.grad is None else p.grad.clone() for p in method.parameters()]
     agent.update_critic(batch, method.compute_reward(batch), None, step)
-    assert all(torch.equal(g, p.grad) for g, p in zip(grads, method.parameters(), strict=True))
+    assert all(
+        p.grad is None if g is None else torch.equal(g, p.grad)
+        for g, p in zip(grads, method.parameters(), strict=True)
+    )
 
 
 def assert_backbone_updates_lower_the_loss(

@@ -7,6 +7,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+from helpers import assert_critic_step_leaves_method_grads
 
 from selfref.agents import RND, make_agent
 from selfref.agents.base import RunningMeanStd, URLMethod
@@ -96,10 +97,23 @@ def test_actor_update_increases_q_and_leaves_critic_untouched():
 def test_act_respects_seed_phase_bounds_and_eval_determinism():
     ag = make_agent("ddpg", OBS, ACT, torch.device("cpu"), DDPG_CFG, {}, num_expl_steps=100)
     obs = np.random.randn(OBS).astype(np.float32)
-    a = ag.act(obs, {}, step=0, eval_mode=False)
-    assert a.shape == (ACT,) and np.all(np.abs(a) <= 1)
+    # Seed phase: uniform on [-1, 1] whatever the policy (mean 0, variance 1/3), for one state.
+    np.random.seed(0)
+    seeded = np.stack([ag.act(obs, {}, step=0, eval_mode=False) for _ in range(4000)])
+    assert seeded.shape == (4000, ACT) and np.all(np.abs(seeded) <= 1)
+    assert np.abs(seeded.mean(0)).max() < 0.05 and np.abs(seeded.var(0) - 1 / 3).max() < 0.03
+    # Evaluation: the actor's mean, tanh of its last layer, with no noise.
     e1, e2 = ag.act(obs, {}, 500, True), ag.act(obs, {}, 500, True)
     np.testing.assert_array_equal(e1, e2)
+    with torch.no_grad():
+        x = torch.as_tensor(obs)[None]
+        mean = torch.tanh(ag.actor.policy(ag.actor.trunk(x)))[0].numpy()
+    np.testing.assert_allclose(e1, mean, rtol=1e-6, atol=1e-7)
+    # After the seed phase a training action is that mean plus N(0, 0.2²) noise (DDPG_CFG).
+    torch.manual_seed(0)
+    noisy = np.stack([ag.act(obs, {}, 500, False) for _ in range(2000)])
+    inside = np.abs(noisy).max(1) < 1  # away from the clamp
+    assert np.abs((noisy - mean)[inside].std(0) - 0.2).max() < 0.03
 
 
 def test_init_from_pretrained_copies_actor_and_critic_trunk_only():
@@ -292,19 +306,15 @@ def test_rnd_update_trains_predictor_not_target_and_reward_has_no_grad():
     for _ in range(30):
         reward, _ = rnd.update_and_reward(b, 0)
         assert not reward.requires_grad
-        errors.append(rnd.prediction_error(b.next_obs).mean().item())
+        errors.append(rnd.prediction_error(b.obs).mean().item())
     assert not torch.equal(pred0, flat(rnd.predictor))
     assert torch.equal(targ0, flat(rnd.target))
     assert errors[-1] < errors[0]
     # Through the backbone: the critic's update gets no gradient path into RND's networks.
     critic_params = set(map(id, ag.critic.parameters()))
     assert not critic_params & set(map(id, rnd.parameters()))
-    grads_before = [p.grad for p in rnd.predictor.parameters()]
-    ag.update_critic(b, rnd.compute_reward(b), None, 10)
-    assert all(
-        (g0 is None and p.grad is None) or torch.equal(g0, p.grad)
-        for g0, p in zip(grads_before, rnd.predictor.parameters(), strict=True)
-    )
+    # (copies of the grads: autograd accumulates into p.grad in place)
+    assert_critic_step_leaves_method_grads(ag, rnd, b)
 
 
 def test_full_state_dict_round_trip_includes_optimizer():

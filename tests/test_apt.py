@@ -78,7 +78,13 @@ def test_icm_reward_is_knn_entropy_of_the_updated_representation_of_s():
         got.append(reward)
     for g, want in zip(got, brute_entropy(reps, K, rms=True), strict=True):
         torch.testing.assert_close(g.double(), want, atol=2e-4, rtol=1e-5)
-    assert metrics["intr/apt_knn_mean"] == pytest.approx(apt.knn_rms.mean.item())
+    # The logged running mean: every k-NN distance so far, sum / (ε + count), by hand.
+    total, count = 0.0, 0
+    for rep in reps:
+        rows = rep.double().tolist()
+        total += sum(sum(sorted(math.dist(a, b) for b in rows)[:K]) for a in rows)
+        count += len(rows) * K
+    assert metrics["intr/apt_knn_mean"] == pytest.approx(total / (EPS + count), rel=1e-4)
 
 
 def test_state_reward_is_knn_entropy_of_the_raw_state():

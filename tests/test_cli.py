@@ -115,7 +115,9 @@ def test_hydra_cfg_job_prints_resolved_defaults():
     assert out.returncode == 0, out.stderr
     assert "num_train_frames: 100010" in out.stdout and "batch_size: 512" in out.stdout
     out = run_cli("pretrain", "--help")
-    assert out.returncode == 0 and "pretrain" in out.stdout
+    assert out.returncode == 0
+    methods = "aps, apt, cic, ddpg, diayn, disagreement, icm, moss, proto, rnd, smm"
+    assert f"agent: {methods}" in out.stdout
 
 
 def test_cli_pretrain_finetune_and_errors_end_to_end(tmp_path):

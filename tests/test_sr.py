@@ -31,7 +31,7 @@ from selfref.sr import (
     make_agent,
 )
 from selfref.sr.aggregate import mix, project_many
-from selfref.sr.memory import archive_size, normalise, top_k
+from selfref.sr.memory import archive_size, top_k
 
 CPU = torch.device("cpu")
 OBS, ACT = 6, 2
@@ -570,7 +570,9 @@ def test_the_query_modules_reward_is_the_main_agents():
     assert module.filled == 10
     assert module.update(None)["sr/query_reward"] == pytest.approx(env_rewards.mean(), abs=1e-6)
     assert module._reward_var.count == pytest.approx(1e-4 + 10)
-    assert module._reward_var.var < 100.0  # rewards in [−1, 1]: 1e6 rows would blow it up
+    # The variance of the filled steps' returns only (the 1e6 rows would blow it up).
+    env_returns = _discounted(env_rewards, 0.99)
+    assert module._reward_var.var == pytest.approx(_cleanrl_var([env_returns]), rel=1e-5)
     module.reward_fn = lambda batch: 3.0 * batch.next_obs[:, 0]
     _, next_states = _query_rollout(module, 10, rng)
     module.buf["next_obs"][10:] = 1e6
@@ -579,9 +581,29 @@ def test_the_query_modules_reward_is_the_main_agents():
     # CleanRL's reward normalisation saw the filled steps only: 10 per update, each return a
     # discounted running sum of those rewards (an episode ended at each rollout's last step).
     assert module._reward_var.count == pytest.approx(1e-4 + 20)
-    r = 3.0 * next_states[:, 0]
-    returns = [sum(0.99 ** (t - i) * r[i] for i in range(t + 1)) for t in range(10)]
-    assert module._reward_var.var < 10 * np.var(returns) + 1.0  # stale 1e6 rows would blow it up
+    returns = _discounted(3.0 * next_states[:, 0], 0.99)
+    want = _cleanrl_var([env_returns, returns])
+    assert module._reward_var.var == pytest.approx(want, rel=1e-5)
+
+
+def _discounted(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """Each step's discounted running return within one episode: Σ_{i≤t} γ^(t−i) r_i."""
+    t = np.arange(len(rewards))
+    weights = np.where(t[None, :] <= t[:, None], gamma ** (t[:, None] - t[None, :]), 0.0)
+    return weights @ rewards.astype(np.float64)
+
+
+def _cleanrl_var(batches: list[np.ndarray]) -> float:
+    """CleanRL's RunningMeanStd, written out: mean 0, variance 1 and count 1e-4 to start, then
+    per batch (biased variance v, mean m, size n) the parallel update of Chan et al."""
+    mean, var, count = 0.0, 1.0, 1e-4
+    for x in batches:
+        m, v, n = float(np.mean(x)), float(np.var(x)), len(x)
+        delta, total = m - mean, count + n
+        mean += delta * n / total
+        var = (var * count + v * n + delta**2 * count * n / total) / total
+        count = total
+    return var
 
 
 def test_the_workspace_gives_pretraining_the_intrinsic_reward_and_finetuning_the_task_reward(
@@ -882,7 +904,9 @@ def test_snapshot_keeps_the_trajectories_of_the_oldest_keys():
     fresh = fresh_sr.memory
     key = np.array([[13]])  # last state of episode 7-13: trajectory 11, 12, 13
     assert mem.trajectory_ids(key).tolist() == [[[11, 12, 13]]]
-    np.testing.assert_array_equal(fresh.trajectories(key), mem.trajectories(key))
+    want = np.stack([id_state(i) for i in (11, 12, 13)])[None]  # (keys, D, obs)
+    np.testing.assert_array_equal(mem.trajectories(key), want)
+    np.testing.assert_array_equal(fresh.trajectories(key), want)
 
 
 def test_memory_refuses_a_state_of_another_trajectory_length():
@@ -960,21 +984,32 @@ def test_every_method_updates_with_sr(name, mode, requery):
     assert all(np.isfinite(v) for v in sr_metrics.values()), sr_metrics
     if mode == "noise":
         assert "sr_keys" not in replay.extras and agent.actor.aggregator is None
+    nets = {"actor": agent.actor, "critic": agent.critic}
+    before = {n: {k: v.detach().clone() for k, v in m.named_parameters()} for n, m in nets.items()}
     for step in range(2):
         metrics = agent.update(replay.sample(32), 100 + step, reward_free=pretrain)
         assert metrics and all(np.isfinite(v) for v in metrics.values()), metrics
+    # Both networks learned, u's columns and (where there is one) the aggregator included.
+    for n, net in nets.items():
+        moved = changed(net, before[n])
+        ref = "ref_weight" if n == "actor" else "heads.ref_weight"
+        assert any(k.startswith("trunk.") for k in moved) and ref in moved, (n, moved)
+        if net.aggregator is not None:
+            assert any(k.startswith("aggregator.") for k in moved), (n, moved)
 
 
-def _brute_force_ids(mem, queries: np.ndarray, k: int, exclude: np.ndarray) -> list[set]:
-    """Top-k cosine over the window's states by numpy, each row's excluded ids left out."""
-    window = np.arange(mem.oldest_searchable, mem.total)
-    states = mem.states[window % mem.capacity]
-    sims = normalise(queries) @ normalise(states).T
+def _brute_force_ids(
+    ids: np.ndarray, states: np.ndarray, queries: np.ndarray, k: int, exclude: np.ndarray
+) -> list[set]:
+    """Top-k cosine (float64 numpy) over `states` with global `ids`, the test's own data, each
+    query's excluded id range [first, last] left out."""
+    unit = states.astype(np.float64) / np.linalg.norm(states, axis=1, keepdims=True)
+    q = queries.astype(np.float64) / np.linalg.norm(queries, axis=1, keepdims=True)
     out = []
-    for row, (first, last) in zip(sims, exclude, strict=True):
-        allowed = ~((window >= first) & (window <= last))
+    for row, (first, last) in zip(q @ unit.T, exclude, strict=True):
+        allowed = ~((ids >= first) & (ids <= last))
         order = np.argsort(-np.where(allowed, row, -np.inf), kind="stable")[:k]
-        out.append({int(window[j]) for j in order if allowed[j]})
+        out.append({int(ids[j]) for j in order if allowed[j]})
     return out
 
 
@@ -982,12 +1017,15 @@ def _brute_force_ids(mem, queries: np.ndarray, k: int, exclude: np.ndarray) -> l
 def test_search_with_excluded_ranges_equals_brute_force(backend):
     rng = np.random.default_rng(5)
     mem = ReferenceMemory(6, window=50, archive=120, traj_len=2, backend=backend)
-    for n in (13, 20, 9, 17):  # 59 states: the window has evicted the oldest
-        mem.add_episode(rng.standard_normal((n, 6)).astype(np.float32))
+    episodes = [rng.standard_normal((n, 6)).astype(np.float32) for n in (13, 20, 9, 17)]
+    for states in episodes:  # 59 states with ids 0..58: the window of 50 holds ids 9..58
+        mem.add_episode(states)
+    searchable = np.concatenate(episodes)[9:]
     queries = rng.standard_normal((5, 6)).astype(np.float32)
     exclude = np.array([[13, 32], [42, 58], [0, -1], [9, 58], [33, 41]])  # the third: empty
     ids, _ = mem.search(queries, 4, exclude)
-    for row, want in zip(ids, _brute_force_ids(mem, queries, 4, exclude), strict=True):
+    truth = _brute_force_ids(np.arange(9, 59), searchable, queries, 4, exclude)
+    for row, want in zip(ids, truth, strict=True):
         assert set(row[row >= 0].tolist()) == want
     assert (ids[3] == -1).all()  # [9, 58] covers the whole window (ids 9..58)
     drawn = mem.random_ids(5, 30, np.random.default_rng(0), exclude)
@@ -1021,13 +1059,15 @@ def test_requery_repeats_the_act_time_search_without_the_rows_own_episode(mode):
     }
     obs = torch.as_tensor(replay.obs[rows])
     ids = sr.requery(obs, None, extras).numpy()
-    own = sr.memory.episode_range(first)
+    own = np.stack([first, first + 20], axis=1)  # each row's episode: 21 states from `first`
+    np.testing.assert_array_equal(sr.memory.episode_range(first), own)
     assert not ((ids >= own[:, :1]) & (ids <= own[:, 1:])).any()
     stored = replay.extras["sr_keys"][rows]
     last = episode == episode.max()
     np.testing.assert_array_equal(np.sort(ids[last], 1), np.sort(stored[last], 1))
     by_state = learned < 0.5
-    truth = _brute_force_ids(sr.memory, replay.obs[rows], sr.k, own)
+    # The memory holds the 4 episodes' 84 states with ids 0..83, in the replay's row order.
+    truth = _brute_force_ids(rows, replay.obs[rows], replay.obs[rows], sr.k, own)
     for i in np.flatnonzero(by_state):
         assert set(ids[i].tolist()) == truth[i]
     if mode == "query":  # learned rows query with a sampled query, not the state

@@ -321,7 +321,7 @@ def test_resume_with_sr_is_bit_identical(tmp_path, monkeypatch, capsys, fake_env
 
 @pytest.mark.slow
 def test_resume_with_sr_after_kill_9(tmp_path):
-    """The same through the CLI with a real SIGKILL at a random point after a checkpoint."""
+    """The same through the CLI with a real SIGKILL 0.3 s after a checkpoint was written."""
     ref = compose_cfg("pretrain", [*RESUME, f"root_dir={tmp_path / 'ref'}"])
     Workspace(ref, ref.run_dir).run()
     root = tmp_path / "killed"

@@ -684,12 +684,23 @@ def test_tiny_real_sweep_runs_pretrain_then_finetune_then_skips(tmp_path, capsys
 def test_a_stop_signal_to_the_sweep_stops_its_runs_after_their_checkpoint(tmp_path, monkeypatch):
     """SIGTERM to the sweep (a batch system stopping the pool): no further run starts, the
     running ones get SIGTERM (they checkpoint and exit 128 + 15), and the pool waits for them."""
+    # A run that, on SIGTERM, takes a while to write its checkpoint (a marker file) and exits.
     child = (
-        "import signal, sys, time\n"
-        "signal.signal(signal.SIGTERM, lambda *a: sys.exit(128 + signal.SIGTERM))\n"
+        "import pathlib, signal, sys, time\n"
+        "def stop(*a):\n"
+        "    time.sleep(0.5)\n"
+        "    pathlib.Path(sys.argv[1]).write_text('checkpoint')\n"
+        "    sys.exit(128 + signal.SIGTERM)\n"
+        "signal.signal(signal.SIGTERM, stop)\n"
         "time.sleep(60)\n"
     )
-    monkeypatch.setattr(sweep.Run, "argv", lambda self: [sys.executable, "-c", child])
+    marks = tmp_path / "checkpoints"
+    marks.mkdir()
+
+    def argv(self: sweep.Run) -> list[str]:
+        return [sys.executable, "-c", child, str(marks / f"{self.key.replace('/', '_')}.pt")]
+
+    monkeypatch.setattr(sweep.Run, "argv", argv)
     plan = sweep.plan("ablation_budget", ["seed=0", f"root_dir={tmp_path}"])
 
     def signal_once_both_run() -> None:
@@ -707,6 +718,7 @@ def test_a_stop_signal_to_the_sweep_stops_its_runs_after_their_checkpoint(tmp_pa
                                  echo=lines.append, stop=stop)  # fmt: skip
     timer.join()
     assert outcome.signal_name == "SIGTERM" and len(outcome.stopped) == 2, outcome.failed
+    assert len(list(marks.glob("*.pt"))) == 2  # the pool returned after both checkpoints
     assert not outcome.ok and not outcome.failed and not sweep._LIVE
     assert "[sweep] SIGTERM: no more runs start; the running ones checkpoint" in lines
     assert sum("stopped (exit 143)" in line for line in lines) == 2

@@ -93,7 +93,8 @@ def test_pretrain_then_finetune_writes_documented_outputs(tmp_path, tiny):
     evals = pd.read_csv(ws.run_dir / "eval.csv")
     assert list(evals["frame"]) == [0, 1000, 2000]
     assert saved["score"] == pytest.approx(evals["episode_reward"].iloc[-1])
-    # The finetuned actor started from the snapshot's actor.
+    # The snapshot holds an actor of the finetuned agent's layout (that finetuning starts from
+    # its weights: test_snapshot_round_trip_restores_pretrained_networks).
     state = torch.load(snap, weights_only=True)["state"]
     assert state["actor"].keys() == ws.agent.actor.state_dict().keys()
 
