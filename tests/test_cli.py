@@ -76,6 +76,14 @@ def test_bad_types_and_ranges_give_one_line_errors(args, bad, choices, capsys, t
          "unknown setting agent.foo for agent=rnd; valid keys: clip_val, lr, rep_dim, "
          "reward_after_update, scale"),
         (["finetune", "ddpg.hiden_dim=64"], "unknown setting ddpg.hiden_dim; valid keys: batch"),
+        (["pretrain", "sr=yes"], "unknown sr 'yes'; valid choices: off, on"),
+        (["pretrain", "+experiment=main"],
+         "unknown experiment 'main' for pretrain; valid choices: ablation_D_pretrain, "
+         "ablation_budget_pretrain, ablation_hidden_pretrain, ablation_k_pretrain, "
+         "ablation_mode_pretrain, "
+         "ablation_window_pretrain, efficiency_quadruped_pretrain, main_pretrain, maze_pretrain"),
+        (["finetune", "+experiment=main_pretrain"],
+         "unknown experiment 'main_pretrain' for finetune; valid choices: ablation_D_finetune, "),
     ],
 )  # fmt: skip
 def test_overrides_hydra_refuses_are_one_line_before_anything_is_made(

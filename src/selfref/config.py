@@ -21,6 +21,7 @@ from typing import Any
 
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
+from hydra.core.config_store import ConfigStore
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
@@ -71,7 +72,42 @@ def hydra_context() -> Iterator[None]:
         yield
 
 
+_MISSING_OPTION = re.compile(r"In '(\w+)': Could not find '(\w+)/([^']*)'")
+
+
+def group_choices(group: str, phase: str | None = None) -> list[str]:
+    """The options of a config group, as Hydra finds them (yaml files under configs/ and the
+    schema's ConfigStore entries) without the structured schema stored beside them; for
+    `experiment` with `phase`, that phase's grid stages only."""
+    names = {f.stem for f in (Path(CONFIG_PATH) / group).glob("*.yaml")}
+    if ConfigStore.instance().repo.get(group) is not None:
+        names |= {Path(n).stem for n in ConfigStore.instance().list(group)}
+    names.discard("schema")
+    if group == "experiment" and phase is not None:
+        names = {n for n in names if n.endswith(f"_{phase}") or f"_{phase}_" in n}
+    return sorted(names)
+
+
+def check_experiment(phase: str, overrides: Sequence[str]) -> None:
+    """`+experiment=<stage>` must be one of `phase`'s stages: another phase's would compose
+    (it only sets values) and silently run the phase's defaults instead."""
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if key.lstrip("+~") == "experiment" and value:
+            choices = group_choices("experiment", phase)
+            if value not in choices:
+                raise ConfigError(
+                    f"unknown experiment {value!r} for {phase}; valid choices: {', '.join(choices)}"
+                )
+
+
 def _override_error(exc: BaseException, context: str) -> ConfigError:
+    missing = _MISSING_OPTION.search(first_line(exc))
+    if missing:  # sr=bogus, +experiment=bogus: name the group's options
+        phase, group, name = missing.groups()
+        choices = ", ".join(group_choices(group, phase))
+        owner = f" for {phase}" if group == "experiment" else ""
+        return ConfigError(f"unknown {group} {name!r}{owner}; valid choices: {choices}")
     cause = exc.__cause__
     key = getattr(cause, "full_key", None)
     if isinstance(cause, ValidationError) and key:  # a value of the wrong type (selfref.schema)
@@ -101,6 +137,7 @@ def compose(
 ) -> DictConfig:
     """`config` (pretrain or finetune) with `overrides`, as the command line would compose it;
     an override Hydra refuses is one line starting with `context`."""
+    check_experiment(config, overrides)
     try:
         with hydra_context():
             return hydra_compose(
