@@ -527,3 +527,57 @@ def test_budget_curve_starts_from_ddpg_from_scratch(tmp_path: Path, capsys):
     run_report(capsys, str(tmp_path))
     assert (tmp_path / "report" / "budgets_quadruped.png").stat().st_size > 0
     assert "IQM vs pretraining frames" in (tmp_path / "report" / "report.md").read_text()
+
+
+def _reaggregate_module():
+    """scripts/reaggregate.py, the re-aggregation that reads result.json files without selfref."""
+    import importlib.util
+
+    path = Path(__file__).parent.parent / "scripts" / "reaggregate.py"
+    spec = importlib.util.spec_from_file_location("reaggregate", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_independent_reaggregation_gives_the_reports_intervals(tmp_path: Path, capsys):
+    """issue 13's check: the committed results re-aggregated by plain rliable (and json) give the
+    same points and 95% intervals as `selfref report`, seed for seed; the policy-change pair too.
+    A 0k and a 100k point, RND vs RND + SR, 4 quadruped tasks × 3 seeds (seed 2 lacks one task
+    in one group: left out of that group's matrix by both)."""
+    rng = np.random.default_rng(4)
+    tasks = ["quadruped_walk", "quadruped_run", "quadruped_stand", "quadruped_jump"]
+    for agent, frames in (("ddpg", 0), ("rnd", 100_000)):
+        for sr in (False, True):
+            for task in tasks:
+                for seed in range(3):
+                    if (agent, sr, task, seed) == ("rnd", True, "quadruped_jump", 2):
+                        continue
+                    run = write_result(tmp_path, agent, sr, task, seed, rng.uniform(50, 900),
+                                       frames=frames)  # fmt: skip
+                    if agent == "rnd":
+                        pair = {"kl_mean": rng.uniform(0, 2), "intr_return_norm": rng.uniform()}
+                        _edit_result(run, forgetting=pair)
+    rep = build_report([tmp_path], reps=300, seed=SEED)
+    script = _reaggregate_module()
+    groups = script.load(tmp_path)
+    aggregates = {(a.group.agent, a.group.sr, a.group.pretrain_frames): a for a in rep.aggregates}
+    assert set(groups) == set(aggregates) and len(groups) == 4
+    for key, runs in groups.items():
+        scores, seeds, found = script.matrix(runs)
+        assert seeds == ([0, 1] if key == ("rnd", True, 100_000) else [0, 1, 2])
+        point, interval = script.intervals(scores, 300, SEED)
+        agg = aggregates[key]
+        assert list(agg.seeds) == seeds and list(agg.tasks) == found
+        np.testing.assert_allclose(agg.point, point, rtol=1e-12)
+        np.testing.assert_allclose(agg.interval, interval, rtol=1e-12)
+    assert script.main([str(tmp_path), "--reps", "300"]) == 0
+    printed = capsys.readouterr().out.split("mean KL")[1]  # the policy-change table
+    run_report(capsys, str(tmp_path), "--reps", "300")
+    rows = read_csv(tmp_path / "report" / "forgetting.csv")
+    overall = {r["method"]: r for r in rows if r["task"].startswith("all")}
+    for name, label in (("RND", "rnd @ 100k"), ("RND+SR", "rnd + SR @ 100k")):
+        line = next(x for x in printed.splitlines() if x.startswith(f"| {label} |"))
+        assert f"| {overall[name]['KL from pretrained']} |" in line
+        assert f"| {overall[name]['norm. intrinsic return']} |" in line
