@@ -124,3 +124,61 @@ def test_forgetting_needs_a_pretrained_policy(tmp_path):
     cfg = compose_cfg("finetune", ["agent=ddpg", f"root_dir={tmp_path}", *FIN, "forgetting=true"])
     with pytest.raises(ConfigError, match=r"forgetting=true .* agent=ddpg"):
         Workspace(cfg, cfg.run_dir)
+
+
+def _normaliser_script():
+    import importlib.util
+
+    path = Path(__file__).parent.parent / "scripts" / "snapshot_normaliser.py"
+    spec = importlib.util.spec_from_file_location("snapshot_normaliser", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_snapshot_normaliser_scores_the_pretrained_policy_by_the_snapshots_model(
+    pretrained, monkeypatch
+):
+    """scripts/snapshot_normaliser.py: episodes of the snapshot's actor with the run's noise
+    (σ 0.2 around its mean), each scored by the snapshot's RND, loaded here on its own; the run's
+    files are left as they were, and the same call gives the same numbers."""
+    from selfref.agents.rnd import RND
+    from selfref.replay import Batch
+    from selfref.train import forgetting
+
+    result, _ = _finetune(pretrained, "forgetting=true", "forgetting_step=500")
+    run = pretrained / "finetune" / TASK / "rnd" / "pt2000" / "seed0"
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+    steps: list[tuple] = []
+    add = forgetting.IntrinsicReturn.add
+    monkeypatch.setattr(
+        forgetting.IntrinsicReturn, "add", lambda self, *a: (steps.append(a), add(self, *a))
+    )
+    script = _normaliser_script()
+    row = script.row(run, episodes=2)
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("*")} == before
+    assert row is not None and row["episodes"] == 2 and len(steps) == 2 * 500
+    snap = torch.load(result["snapshot"], weights_only=True)
+    rnd = RND(2 * 2, 2, hidden_dim=32)  # point_mass_maze: 4-d states, 2-d actions
+    rnd.load_full_state_dict(snap["state"]["method"])
+    actor = Actor(4, 2, 32)
+    actor.load_state_dict(snap["state"]["actor"])
+    returns = []
+    for episode in (steps[:500], steps[500:]):
+        obs, action, next_obs = (
+            torch.as_tensor(np.stack([s[i] for s in episode])) for i in range(3)
+        )
+        n = len(obs)
+        batch = Batch(obs, action, torch.zeros(n, 1), torch.ones(n, 1), next_obs)
+        returns.append(float(rnd.compute_reward(batch).sum()))
+        with torch.no_grad():
+            noise = (action - actor(obs)).numpy()
+        inside = np.abs(action.numpy()).max(1) < 1  # away from the clamp to [-1, 1]
+        assert abs(noise[inside].std() - 0.2) < 0.03
+    mean = sum(returns) / 2
+    assert row["snapshot_intr_return"] == pytest.approx(mean, rel=1e-5)
+    assert row["intr_return"] == result["forgetting"]["intr_return"]
+    assert row["intr_return_norm_snapshot"] == pytest.approx(row["intr_return"] / mean, rel=1e-5)
+    steps.clear()
+    assert script.row(run, episodes=2)["snapshot_intr_return"] == row["snapshot_intr_return"]

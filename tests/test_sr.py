@@ -1157,3 +1157,48 @@ def test_actor_and_critic_consume_u_like_the_unfused_networks(b):
     torch.testing.assert_close(
         critic(obs, action, skill, refs), torch.stack(qs), atol=1e-10, rtol=0
     )
+
+
+def test_the_policys_own_intrinsic_return_leaves_the_memory_and_query_module_alone():
+    """`policy_intrinsic_returns` (the forgetting measure's snapshot normaliser) plays with the
+    agent's retrieval as it is: nothing is added to the memory, the query module records no
+    step and takes no PPO step; every episode is scored by the reward function given."""
+    import dm_env
+
+    from selfref.envs import TimeStep
+    from selfref.train.forgetting import policy_intrinsic_returns
+
+    class Env:  # 20-step episodes of random states
+        def __init__(self) -> None:
+            self.rng, self.t = np.random.default_rng(1), 0
+
+        def reset(self) -> TimeStep:
+            self.t = 0
+            return TimeStep(dm_env.StepType.FIRST, 0.0, 1.0, self.obs())
+
+        def step(self, action: np.ndarray) -> TimeStep:
+            self.t += 1
+            kind = dm_env.StepType.LAST if self.t == 20 else dm_env.StepType.MID
+            return TimeStep(kind, 0.0, 1.0, self.obs())
+
+        def obs(self) -> np.ndarray:
+            return self.rng.standard_normal(OBS).astype(np.float32)
+
+    rng = np.random.default_rng(12)
+    agent = sr_agent("rnd", sr_cfg("query"))
+    sr = agent.extra
+    sr.set_reward_fn(agent.method.compute_reward)
+    fill_replay(agent, 3, rng, length=20)
+    sr.start_finetune(10)
+    total, iteration, filled = sr.memory.total, sr.query.iteration, sr.query.filled
+    scored: list[int] = []
+
+    def reward_fn(batch):
+        scored.append(len(batch.obs))
+        return torch.ones(len(batch.obs), 1)
+
+    returns = policy_intrinsic_returns(agent, sr, Env(), reward_fn, episodes=3, step=100)
+    assert returns == [20.0, 20.0, 20.0] and scored == [20, 20, 20]
+    assert (sr.memory.total, sr.query.iteration, sr.query.filled) == (total, iteration, filled)
+    with pytest.raises(ValueError, match="seed phase"):
+        policy_intrinsic_returns(agent, sr, Env(), reward_fn, 1, step=-1)

@@ -23,8 +23,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from selfref.agents.ddpg import Actor
+from selfref.agents.ddpg import DDPG, Actor
+from selfref.envs import Env
 from selfref.replay import Batch
+from selfref.sr.module import SelfReference
 
 
 class IntrinsicReturn:
@@ -127,3 +129,42 @@ class PolicyDrift:
         self.total, self.steps = float(state["total"]), int(state["steps"])
         self.episode_total = float(state.get("episode_total", 0.0))
         self.episode_steps = int(state.get("episode_steps", 0))
+
+
+def policy_intrinsic_returns(
+    agent: DDPG,
+    sr: SelfReference | None,
+    env: Env,
+    reward_fn: Callable[[Batch], Tensor],
+    episodes: int,
+    step: int,
+) -> list[float]:
+    """The intrinsic returns of `episodes` episodes played by the agent's policy as it is, with
+    its exploration noise at `step` (and with SR its retrieval from the memory as it is: nothing
+    is stored, the query module is not trained), each scored by `reward_fn` when it ends, as
+    `IntrinsicReturn` scores the finetuning episode at `forgetting_step`. Right after a
+    finetuning run loads its snapshot this is the pretrained policy's own intrinsic return under
+    the snapshot's reward model: the forgetting measure's second normaliser (docs/fidelity.md).
+    The method's skill, where it has one, is drawn once per episode (`init_meta`)."""
+    if not agent.policy_acts(step):
+        raise ValueError(f"step {step} is in the uniform seed phase: the policy does not act")
+    scorer = IntrinsicReturn(reward_fn, agent.device)
+    returns: list[float] = []
+    for _ in range(episodes):
+        meta = agent.method.init_meta() if agent.method is not None else {}
+        skill = meta.get("skill")
+        time_step = env.reset()
+        if sr is not None:
+            sr.begin_episode()
+        while not time_step.last():
+            obs = time_step.observation
+            keys = None
+            if sr is not None:
+                keys, _ = sr.retrieve(obs, skill, explore=True, store=False, record=False)
+            action = agent.act(obs, meta, step, eval_mode=False, extra_keys=keys)
+            time_step = env.step(action)
+            scorer.add(obs, action, time_step.observation, skill)
+        value = scorer.end_episode(count=False)
+        assert value is not None
+        returns.append(value)
+    return returns
