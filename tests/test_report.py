@@ -481,6 +481,48 @@ def test_results_no_episode_can_have_are_unparseable_not_a_crash(tmp_path: Path)
         report.parse_result(huge)
 
 
+def _write_train_csv(run: Path, seed_frames: int, kls: list[float | None]) -> None:
+    """train.csv rows of 1000-step episodes with their `forget/kl` (None: not logged, the seed
+    phase), and the config.yaml beside it (action repeat 1)."""
+    lines = ["frame,step,episode,episode_length,forget/kl"]
+    for i, kl in enumerate(kls, 1):
+        lines.append(f"{i * 1000},{i * 1000},{i},1000,{'' if kl is None else kl}")
+    (run / "train.csv").write_text("\n".join(lines) + "\n")
+    (run / "config.yaml").write_text(f"num_seed_frames: {seed_frames}\naction_repeat: 1\n")
+
+
+def test_kl_to_the_probe_step_weights_each_episode_by_its_acting_steps(tmp_path: Path, capsys):
+    """The KL "at 10k training steps": the episodes up to the probe's (ending at step 3000
+    here), each weighted by its steps past the seed phase; later episodes are left out."""
+    # Seed 0: 1500 seed frames: episode 2 acts 500 steps, episode 3 all 1000.
+    run = write_result(tmp_path, "rnd", True, "quadruped_walk", 0, 600.0)
+    _write_train_csv(run, 1500, [None, 0.3, 0.6, 5.0])
+    _edit_result(
+        run, forgetting={"kl_mean": 1.0, "intr_return_norm": 0.5, "intr_return_step": 3000}
+    )
+    # Seed 1: 1000 seed frames: episodes 2 and 3 act 1000 steps each.
+    run = write_result(tmp_path, "rnd", True, "quadruped_walk", 1, 600.0)
+    _write_train_csv(run, 1000, [None, 0.2, 0.4, 9.0])
+    _edit_result(
+        run, forgetting={"kl_mean": 2.0, "intr_return_norm": 0.7, "intr_return_step": 3000}
+    )
+    by_hand = [(0.3 * 500 + 0.6 * 1000) / 1500, (0.2 + 0.4) / 2]  # 0.5, 0.3
+    found = [
+        report.parse_result(r / "result.json").forgetting
+        for r in sorted(
+            (tmp_path / "finetune" / "quadruped_walk" / "rnd_sr" / "pt100000").iterdir()
+        )
+    ]
+    assert [f["kl_mean_to_probe"] for f in found] == pytest.approx(by_hand)
+    run_report(capsys, str(tmp_path))
+    (row,) = read_csv(tmp_path / "report" / "forgetting.csv")
+    assert row["KL to the probe step"] == "0.4 ± 0.1"  # mean 0.4, std 0.1414 / √2 = 0.1
+    assert row["KL from pretrained"] == "1.5 ± 0.5"
+    # Without train.csv (or without a probe step) there is nothing to rebuild it from.
+    (run / "train.csv").unlink()
+    assert report.parse_result(run / "result.json").forgetting["kl_mean_to_probe"] is None
+
+
 def test_forgetting_table_has_an_all_tasks_row_pooling_the_runs(tmp_path: Path, capsys):
     values = {"quadruped_walk": ([0.2, 0.4], [0.9, 0.7]), "quadruped_run": ([0.6, 0.8], [0.5, 0.3])}
     for task, (kls, norms) in values.items():

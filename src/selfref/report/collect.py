@@ -57,8 +57,35 @@ def parse_result(path: Path) -> Result:
         raise ValueError(f"'score' is {score!r} (valid: a finite return within ±{MAX_SCORE:g})")
     group = Group(agent, sr, (sr_mode or "query") if sr else None, frames, variant_of(data))
     forgetting = data.get("forgetting")
-    forgetting = forgetting if isinstance(forgetting, dict) else None
+    forgetting = dict(forgetting) if isinstance(forgetting, dict) else None
+    if forgetting is not None:
+        forgetting["kl_mean_to_probe"] = kl_to_probe(
+            path.parent, forgetting.get("intr_return_step")
+        )
     return Result(path, group, task, seed, float(score), forgetting)
+
+
+def kl_to_probe(run_dir: Path, probe_step: Any) -> float | None:
+    """The mean KL from the pretrained policy over the acting steps up to the intrinsic-return
+    probe's episode (the paper's table: "at 10k training steps"), from the run's per-episode
+    `forget/kl` in train.csv, each weighted by its acting steps (those past the seed phase of
+    config.yaml); None where a file or the probe is missing."""
+    import pandas as pd
+    import yaml
+
+    if not isinstance(probe_step, int):
+        return None
+    try:
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+        seed_steps = int(cfg["num_seed_frames"]) // int(cfg["action_repeat"])
+        train = pd.read_csv(run_dir / "train.csv", usecols=["step", "episode_length", "forget/kl"])
+    except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        return None
+    rows = train[(train["step"] <= probe_step) & train["forget/kl"].notna()]
+    acting = (rows["step"] - seed_steps).clip(lower=0, upper=rows["episode_length"])
+    if acting.sum() <= 0:
+        return None
+    return float((rows["forget/kl"] * acting).sum() / acting.sum())
 
 
 def _run_description(run_dir: Path) -> str:

@@ -235,13 +235,21 @@ def _mean_se(values: Sequence[float]) -> str:
 
 def forgetting_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     """The paper's policy-change table from `forgetting=true` finetunes: per method setting and
-    task, the mean KL from the pretrained policy over finetuning and the intrinsic return at
-    `forgetting_step` over the mean pretraining one (mean ± standard error over seeds)."""
+    task, the mean KL from the pretrained policy over finetuning and up to the probe's episode
+    (`forgetting_step`, from train.csv), and the intrinsic return at `forgetting_step` over the
+    mean pretraining one (mean ± standard error over seeds)."""
     cells: dict[tuple[Group, str], list[dict[str, Any]]] = {}
     for r in report.results:
         if r.forgetting is not None:
             cells.setdefault((r.group, r.task), []).append(r.forgetting)
-    header = ["method", "task", "seeds", "KL from pretrained", "norm. intrinsic return"]
+    header = [
+        "method",
+        "task",
+        "seeds",
+        "KL from pretrained",
+        "KL to the probe step",
+        "norm. intrinsic return",
+    ]
     rows = []
     overall: dict[Group, list[dict[str, Any]]] = {}
     for (g, task), fs in sorted(cells.items(), key=lambda kv: (kv[0][1], kv[0][0].pair_key)):
@@ -257,6 +265,8 @@ def forgetting_rows(report: Report) -> tuple[list[str], list[list[str]]]:
 
 def _forgetting_cells(fs: list[dict[str, Any]]) -> list[str]:
     """Mean ± standard error over the runs (seeds; in an `all` row, tasks × seeds)."""
-    kl = [f["kl_mean"] for f in fs if isinstance(f.get("kl_mean"), int | float)]
-    norm = [f["intr_return_norm"] for f in fs if isinstance(f.get("intr_return_norm"), int | float)]
-    return [_mean_se(kl), _mean_se(norm)]
+
+    def values(key: str) -> list[float]:
+        return [f[key] for f in fs if isinstance(f.get(key), int | float)]
+
+    return [_mean_se(values(k)) for k in ("kl_mean", "kl_mean_to_probe", "intr_return_norm")]
