@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import filecmp
 import shutil
+import subprocess
 import sys
 from collections import Counter
 from pathlib import Path
@@ -66,6 +67,12 @@ def main(argv: list[str]) -> None:
     print(f"collect_runs: {len(runs)}{total} finished, {len(copied)} copied now")
     for r in copied:
         print(f"  {r}")
+    # The point is to commit them: say so at once if git would silently leave them out.
+    ignored = subprocess.run(["git", "check-ignore", "-q", str(args.dest / "COUNT.md")],
+                             cwd=args.dest, capture_output=True)  # fmt: skip
+    if ignored.returncode == 0:
+        sys.exit(f"collect_runs: error: {args.dest} is ignored by git (.gitignore): "
+                 "nothing copied there can be committed")  # fmt: skip
 
 
 if __name__ == "__main__":
