@@ -1,0 +1,76 @@
+"""The repository scripts that handle committed results: scripts/collect_runs.py."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+from pathlib import Path
+
+import pytest
+
+SCRIPTS = Path(__file__).parent.parent / "scripts"
+
+
+def load(name: str):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _runs(root: Path) -> None:
+    """A finished pretraining run (with its snapshot and checkpoint), a finished finetune (with
+    replay) and an unfinished finetune."""
+    pre = root / "pretrain" / "quadruped" / "rnd" / "seed0"
+    (pre / "snapshots").mkdir(parents=True)
+    for name in ("summary.json", "config.yaml", "train.csv", "checkpoint.pt"):
+        (pre / name).write_text(name)
+    (pre / "snapshots" / "snapshot_100000.pt").write_text("big")
+    fine = root / "finetune" / "quadruped_walk" / "rnd" / "pt100000" / "seed0"
+    fine.mkdir(parents=True)
+    for name in ("result.json", "config.yaml", "train.csv", "eval.csv", "replay.npz"):
+        (fine / name).write_text(name)
+    todo = root / "finetune" / "quadruped_walk" / "rnd" / "pt100000" / "seed1"
+    todo.mkdir(parents=True)
+    (todo / "config.yaml").write_text("unfinished")
+
+
+def _git_repo(path: Path, ignore: str = "") -> Path:
+    path.mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(path)], check=True)
+    (path / ".gitignore").write_text(ignore)
+    return path
+
+
+def test_collect_runs_copies_the_small_outputs_of_finished_runs_and_counts_them(tmp_path, capsys):
+    collect = load("collect_runs")
+    _runs(tmp_path / "root")
+    dest = _git_repo(tmp_path / "repo") / "results" / "grid" / "runs"
+    collect.main([str(tmp_path / "root"), str(dest), "--expect", "5"])
+    copied = sorted(str(p.relative_to(dest)) for p in dest.rglob("*") if p.is_file())
+    assert copied == [
+        "COUNT.md",
+        "finetune/quadruped_walk/rnd/pt100000/seed0/config.yaml",
+        "finetune/quadruped_walk/rnd/pt100000/seed0/eval.csv",
+        "finetune/quadruped_walk/rnd/pt100000/seed0/result.json",
+        "finetune/quadruped_walk/rnd/pt100000/seed0/train.csv",
+        "pretrain/quadruped/rnd/seed0/config.yaml",
+        "pretrain/quadruped/rnd/seed0/summary.json",
+        "pretrain/quadruped/rnd/seed0/train.csv",
+    ]
+    count = (dest / "COUNT.md").read_text()
+    assert count.startswith("# Finished runs: 2 of 5") and "- `pretrain/`: 1" in count
+    assert "collect_runs: 2 of 5 finished, 2 copied now" in capsys.readouterr().out
+    collect.main([str(tmp_path / "root"), str(dest), "--expect", "5"])  # nothing new
+    assert "2 of 5 finished, 0 copied now" in capsys.readouterr().out
+
+
+def test_collect_runs_refuses_a_destination_git_ignores(tmp_path):
+    """Committing is the point: a destination under an ignored directory (a `runs/` pattern
+    matches results/<grid>/runs too) is one line, not a silent loss."""
+    collect = load("collect_runs")
+    _runs(tmp_path / "root")
+    dest = _git_repo(tmp_path / "repo", ignore="runs/\n") / "results" / "grid" / "runs"
+    with pytest.raises(SystemExit, match=r"runs is ignored by git \(\.gitignore\)"):
+        collect.main([str(tmp_path / "root"), str(dest)])
