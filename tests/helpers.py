@@ -4,6 +4,7 @@ snapshots, the backbone plumbing checks, checkpoint round trips and a brute-forc
 from __future__ import annotations
 
 import copy
+import importlib.util
 from collections.abc import Callable
 from pathlib import Path
 
@@ -189,3 +190,13 @@ def composed_agent(name: str) -> dict:
 
     cfg = config.compose("pretrain", [f"agent={name}"])
     return OmegaConf.to_container(cfg.agent)  # type: ignore[return-value]
+
+
+def load_script(name: str):
+    """scripts/<name>.py as a module (the repository's scripts are not a package)."""
+    path = Path(__file__).parent.parent / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

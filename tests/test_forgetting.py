@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 import torch
 from conftest import TINY, compose_cfg
+from helpers import load_script
 
 from selfref.agents.ddpg import Actor
 from selfref.errors import ConfigError
@@ -126,17 +127,6 @@ def test_forgetting_needs_a_pretrained_policy(tmp_path):
         Workspace(cfg, cfg.run_dir)
 
 
-def _normaliser_script():
-    import importlib.util
-
-    path = Path(__file__).parent.parent / "scripts" / "snapshot_normaliser.py"
-    spec = importlib.util.spec_from_file_location("snapshot_normaliser", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_snapshot_normaliser_scores_the_pretrained_policy_by_the_snapshots_model(
     pretrained, monkeypatch
 ):
@@ -155,7 +145,7 @@ def test_the_snapshot_normaliser_scores_the_pretrained_policy_by_the_snapshots_m
     monkeypatch.setattr(
         forgetting.IntrinsicReturn, "add", lambda self, *a: (steps.append(a), add(self, *a))
     )
-    script = _normaliser_script()
+    script = load_script("snapshot_normaliser")
     row = script.row(run, episodes=2)
     assert {p: p.stat().st_mtime_ns for p in run.rglob("*")} == before
     assert row is not None and row["episodes"] == 2 and len(steps) == 2 * 500

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import load_script
 from rliable import library as rly
 from rliable import metrics
 
@@ -571,18 +572,6 @@ def test_budget_curve_starts_from_ddpg_from_scratch(tmp_path: Path, capsys):
     assert "IQM vs pretraining frames" in (tmp_path / "report" / "report.md").read_text()
 
 
-def _reaggregate_module():
-    """scripts/reaggregate.py, the re-aggregation that reads result.json files without selfref."""
-    import importlib.util
-
-    path = Path(__file__).parent.parent / "scripts" / "reaggregate.py"
-    spec = importlib.util.spec_from_file_location("reaggregate", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_independent_reaggregation_gives_the_reports_intervals(tmp_path: Path, capsys):
     """issue 13's check: the committed results re-aggregated by plain rliable (and json) give the
     same points and 95% intervals as `selfref report`, seed for seed; the policy-change pair too.
@@ -602,7 +591,7 @@ def test_the_independent_reaggregation_gives_the_reports_intervals(tmp_path: Pat
                         pair = {"kl_mean": rng.uniform(0, 2), "intr_return_norm": rng.uniform()}
                         _edit_result(run, forgetting=pair)
     rep = build_report([tmp_path], reps=300, seed=SEED)
-    script = _reaggregate_module()
+    script = load_script("reaggregate")
     groups = script.load(tmp_path)
     aggregates = {(a.group.agent, a.group.sr, a.group.pretrain_frames): a for a in rep.aggregates}
     assert set(groups) == set(aggregates) and len(groups) == 4

@@ -2,21 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 from pathlib import Path
 
 import pytest
-
-SCRIPTS = Path(__file__).parent.parent / "scripts"
-
-
-def load(name: str):
-    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from helpers import load_script
 
 
 def _runs(root: Path) -> None:
@@ -44,7 +34,7 @@ def _git_repo(path: Path, ignore: str = "") -> Path:
 
 
 def test_collect_runs_copies_the_small_outputs_of_finished_runs_and_counts_them(tmp_path, capsys):
-    collect = load("collect_runs")
+    collect = load_script("collect_runs")
     _runs(tmp_path / "root")
     dest = _git_repo(tmp_path / "repo") / "results" / "grid" / "runs"
     collect.main([str(tmp_path / "root"), str(dest), "--expect", "5"])
@@ -69,7 +59,7 @@ def test_collect_runs_copies_the_small_outputs_of_finished_runs_and_counts_them(
 def test_collect_runs_refuses_a_destination_git_ignores(tmp_path):
     """Committing is the point: a destination under an ignored directory (a `runs/` pattern
     matches results/<grid>/runs too) is one line, not a silent loss."""
-    collect = load("collect_runs")
+    collect = load_script("collect_runs")
     _runs(tmp_path / "root")
     dest = _git_repo(tmp_path / "repo", ignore="runs/\n") / "results" / "grid" / "runs"
     with pytest.raises(SystemExit, match=r"runs is ignored by git \(\.gitignore\)"):
