@@ -463,8 +463,16 @@ def test_a_failed_pretraining_blocks_only_the_finetunes_it_did_not_feed(tmp_path
     plan = sweep.plan("ablation_budget", ["seed=0", f"root_dir={tmp_path}"])
     (bad,) = [r for r in plan.runs if r.phase == "pretrain" and r.run_dir.parent.name == "rnd_sr"]
     runner = FakeRunner(fail={bad.key: 1})  # crashes after writing its 50k snapshot
-    outcome = pool(plan, runner, workers=2)
+    lines: list[str] = []
+    outcome = sweep.run_pool(plan, 2, runner, logs=False, poll_s=0.01, echo=lines.append)
     assert [r.key for r, _ in outcome.failed] == [bad.key]
+    # Each finished run says how far the grid is; the last one, how it ended.
+    done = [line for line in lines if line.startswith("[sweep] done (")]
+    tallies = [line.split("; ")[1].split(")")[0] for line in done]
+    assert len(done) == len(outcome.ok)
+    assert [t.split(" of ")[0] for t in tallies] == [str(i + 1) for i in range(len(done))]
+    assert all(f" of {len(plan.todo)} done" in t for t in tallies)
+    assert tallies[-1].endswith("done, 1 failed")  # the failure is a pretraining run: early
     # rnd_sr: 4 tasks from the 50k snapshot ran; the 4 x 4 from 100k..2M could not start.
     assert len(outcome.blocked) == 4 * 4
     assert {b.snapshot.name for b in outcome.blocked} == {f"snapshot_{b}.pt" for b in BUDGETS[1:]}

@@ -530,7 +530,10 @@ def run_pool(
                 minutes = (time.monotonic() - t0) / 60
                 if code == 0:
                     out.ok.append(run)
-                    echo(f"[sweep] done ({minutes:.1f} min) {run.run_dir}")
+                    tally = f"{len(out.ok)} of {total} done"
+                    if out.failed:
+                        tally += f", {len(out.failed)} failed"
+                    echo(f"[sweep] done ({minutes:.1f} min; {tally}) {run.run_dir}")
                 elif out.signal_name and (code > 128 or code < 0):  # < 0: before its handler
                     out.stopped.append(run)
                     echo(f"[sweep] stopped (exit {code}): {run.run_dir}")
