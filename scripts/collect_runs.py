@@ -13,6 +13,7 @@ says how many runs are finished, per stage directory, out of `--expect`.
 from __future__ import annotations
 
 import argparse
+import csv
 import filecmp
 import shutil
 import subprocess
@@ -28,6 +29,24 @@ def finished_runs(root: Path) -> list[Path]:
     return sorted(
         p.parent for name in MARKERS for p in root.rglob(name) if "sweep_logs" not in p.parts
     )
+
+
+def continuity_problem(train_csv: Path) -> str | None:
+    """Whether a run's train.csv reads as one uninterrupted run, resumes included: episodes
+    1, 2, 3, … each once, and each row's step the previous one's plus its episode length (a
+    resume that lost or repeated an episode breaks one of the two). None when it does."""
+    if not train_csv.is_file():
+        return "no train.csv"
+    with train_csv.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    step = 0
+    for i, row in enumerate(rows, 1):
+        if int(row["episode"]) != i:
+            return f"row {i} is episode {row['episode']}"
+        step += int(row["episode_length"])
+        if int(row["step"]) != step:
+            return f"episode {i} ends at step {row['step']}, not {step}"
+    return None
 
 
 def collect(root: Path, dest: Path) -> tuple[list[Path], list[Path]]:
@@ -62,11 +81,21 @@ def main(argv: list[str]) -> None:
     lines = [f"# Finished runs: {len(runs)}{total}", ""]
     lines += [f"- `{stage}/`: {n}" for stage, n in sorted(stages.items())]
     lines += ["", *(f"    {r}" for r in runs), ""]
+    problems = {r: continuity_problem(args.root / r / "train.csv") for r in runs}
+    continuous = sum(why is None for why in problems.values())
+    lines += [
+        f"{continuous} of {len(runs)} runs' train.csv read as one continuous run (episodes 1, "
+        "2, … once each, steps adding up), resumes included (`continuity_problem`).",
+        "",
+    ]
     args.dest.mkdir(parents=True, exist_ok=True)
     (args.dest / "COUNT.md").write_text("\n".join(lines))
     print(f"collect_runs: {len(runs)}{total} finished, {len(copied)} copied now")
     for r in copied:
         print(f"  {r}")
+    for r, why in problems.items():
+        if why is not None:
+            print(f"collect_runs: {r}: train.csv is not one continuous run: {why}", file=sys.stderr)
     # The point is to commit them: say so at once if git would silently leave them out.
     ignored = subprocess.run(["git", "check-ignore", "-q", str(args.dest / "COUNT.md")],
                              cwd=args.dest, capture_output=True)  # fmt: skip

@@ -64,3 +64,31 @@ def test_collect_runs_refuses_a_destination_git_ignores(tmp_path):
     dest = _git_repo(tmp_path / "repo", ignore="runs/\n") / "results" / "grid" / "runs"
     with pytest.raises(SystemExit, match=r"runs is ignored by git \(\.gitignore\)"):
         collect.main([str(tmp_path / "root"), str(dest)])
+
+
+def _train_csv(path: Path, episodes: list[tuple[int, int, int]]) -> Path:
+    """train.csv rows (episode, step at its end, its length)."""
+    lines = ["frame,step,episode,episode_length"]
+    lines += [f"{step},{step},{ep},{length}" for ep, step, length in episodes]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_collect_runs_checks_that_each_train_csv_is_one_continuous_run(tmp_path):
+    """A resumed run's train.csv must read as if it never stopped: a resume that repeated or
+    lost an episode is named (issue 13: check after each resume that the run went on where it
+    was)."""
+    check = load_script("collect_runs").continuity_problem
+    whole = [(1, 1000, 1000), (2, 2000, 1000), (3, 2500, 500)]
+    assert check(_train_csv(tmp_path / "a.csv", whole)) is None
+    repeated = [(1, 1000, 1000), (2, 2000, 1000), (2, 2000, 1000), (3, 3000, 1000)]
+    assert check(_train_csv(tmp_path / "b.csv", repeated)) == "row 3 is episode 2"
+    lost_steps = [(1, 1000, 1000), (2, 3000, 1000)]
+    assert (
+        check(_train_csv(tmp_path / "c.csv", lost_steps)) == "episode 2 ends at step 3000, not 2000"
+    )
+    assert check(tmp_path / "missing.csv") == "no train.csv"
+    # And the committed runs of the efficiency grid pass it.
+    runs = Path(__file__).parent.parent / "results" / "efficiency_quadruped" / "runs"
+    for train in sorted(runs.rglob("train.csv")):
+        assert check(train) is None, train
