@@ -612,3 +612,35 @@ def test_the_independent_reaggregation_gives_the_reports_intervals(tmp_path: Pat
         line = next(x for x in printed.splitlines() if x.startswith(f"| {label} |"))
         assert f"| {overall[name]['KL from pretrained']} |" in line
         assert f"| {overall[name]['norm. intrinsic return']} |" in line
+
+
+def test_forgetting_curves_average_each_episode_over_the_runs(tmp_path: Path, capsys):
+    """The per-episode figure: at each episode end every run has, the mean and standard error
+    over a setting's runs of `forget/kl` and of `train/intr_return` over each run's own
+    pretraining normaliser; steps some run lacks are left out."""
+    data = {  # seed: (pretraining normaliser, [(step, kl, intrinsic return)])
+        0: (100.0, [(1000, 0.2, 80.0), (2000, 0.4, 60.0), (3000, 0.9, 50.0)]),
+        1: (200.0, [(1000, 0.4, 100.0), (2000, 0.8, 140.0)]),  # no third episode
+    }
+    for seed, (norm, rows) in data.items():
+        run = write_result(tmp_path, "rnd", True, "quadruped_walk", seed, 600.0)
+        lines = ["frame,step,episode,episode_length,forget/kl,train/intr_return"]
+        lines += [f"{s},{s},{i},1000,{kl},{ret}" for i, (s, kl, ret) in enumerate(rows, 1)]
+        (run / "train.csv").write_text("\n".join(lines) + "\n")
+        (run / "config.yaml").write_text("num_seed_frames: 0\naction_repeat: 1\n")
+        forgetting = {"kl_mean": 0.5, "intr_return_norm": 0.5, "pretrain_intr_return": norm,
+                      "intr_return_step": 2000}  # fmt: skip
+        _edit_result(run, forgetting=forgetting)
+    rep = build_report([tmp_path], reps=50, seed=SEED)
+    curves = report.plots.forgetting_curves(rep)
+    steps, mean, se = curves["RND+SR"]["kl"]
+    assert steps == [1000.0, 2000.0]
+    assert mean == pytest.approx([0.3, 0.6])
+    assert se == pytest.approx([0.1, 0.2])  # |a − b| / 2 for two runs
+    steps, mean, se = curves["RND+SR"]["intr_return"]
+    assert mean == pytest.approx([(0.8 + 0.5) / 2, (0.6 + 0.7) / 2])
+    assert se == pytest.approx([0.15, 0.05])
+    run_report(capsys, str(tmp_path), "--reps", "50")
+    assert (tmp_path / "report" / "forgetting.png").is_file()
+    page = (tmp_path / "report" / "report.html").read_text()
+    assert "Policy change during finetuning, per episode" in page

@@ -13,6 +13,7 @@ from selfref.report.plots import (
     last_video,
     plot_aggregates,
     plot_budgets,
+    plot_forgetting,
     plot_profiles,
     plot_run_curves,
     plot_tasks,
@@ -117,6 +118,8 @@ def _write_plots(report: Report, out: Path, files: list[str]) -> list[tuple[str,
         add(title, plot_budgets(report, out, scope))
     add("Performance profiles (95% bootstrap bands)", plot_profiles(report, out))
     add("Per-task scores, SR vs no SR (mean ± standard error)", plot_tasks(report, out))
+    title = "Policy change during finetuning, per episode (mean ± standard error over runs)"
+    add(title, plot_forgetting(report, out))
     return plots
 
 

@@ -124,6 +124,89 @@ def plot_budgets(report: Report, out: Path, scope: str) -> list[str]:
     return files
 
 
+Curve = tuple[list[float], list[float], list[float]]  # steps, mean, standard error
+
+
+def forgetting_curves(report: Report) -> dict[str, dict[str, Curve]]:
+    """Per method setting, over its `forgetting=true` runs (tasks × seeds pooled): the KL from
+    the pretrained policy of each finetuning episode (`forget/kl`) and its intrinsic return over
+    the run's pretraining normaliser (`train/intr_return` / `pretrain_intr_return`), mean and
+    standard error at each episode end that every run has, from each run's train.csv."""
+    per: dict[str, dict[str, list[dict[float, float]]]] = {}
+    for r in report.results:
+        train = r.path.parent / "train.csv"
+        if r.forgetting is None or not train.is_file():
+            continue
+        norm = r.forgetting.get("pretrain_intr_return")
+        kl: dict[float, float] = {}
+        ret: dict[float, float] = {}
+        with train.open(newline="") as f:
+            for row in csv.DictReader(f):
+                step = float(row["step"])
+                if row.get("forget/kl"):
+                    kl[step] = float(row["forget/kl"])
+                if row.get("train/intr_return") and norm:
+                    ret[step] = float(row["train/intr_return"]) / norm
+        runs = per.setdefault(report.labels[r.group], {"kl": [], "intr_return": []})
+        runs["kl"].append(kl)
+        runs["intr_return"].append(ret)
+    curves: dict[str, dict[str, Curve]] = {}
+    for label, measures in per.items():
+        for measure, runs in measures.items():
+            steps = sorted(set.intersection(*(set(run) for run in runs))) if runs else []
+            if not steps:
+                continue
+            mean, se = [], []
+            n = len(runs)
+            for step in steps:
+                values = [run[step] for run in runs]
+                m = sum(values) / n
+                var = sum((v - m) ** 2 for v in values) / (n - 1) if n > 1 else 0.0
+                mean.append(m)
+                se.append(math.sqrt(var / n))
+            curves.setdefault(label, {})[measure] = (steps, mean, se)
+    return curves
+
+
+def plot_forgetting(report: Report, out: Path) -> list[str]:
+    """The policy change during finetuning, episode by episode: KL from the pretrained policy
+    and the normalised intrinsic return (mean ± standard error over runs), one line per method
+    setting, the probe step marked. Nothing without `forgetting=true` runs."""
+    import matplotlib.pyplot as plt
+
+    curves = forgetting_curves(report)
+    if not curves:
+        return []
+    probe = next(
+        (r.forgetting.get("intr_return_step") for r in report.results if r.forgetting), None
+    )
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.4))
+    titles = {
+        "kl": "KL from the pretrained policy",
+        "intr_return": "intrinsic return / pretraining",
+    }
+    for ax, (measure, title) in zip(axes, titles.items(), strict=True):
+        for label, by_measure in sorted(curves.items()):
+            if measure not in by_measure:
+                continue
+            steps, mean, se = by_measure[measure]
+            line = "-" if "+SR" in label else "--"
+            ax.plot(steps, mean, line, label=label)
+            low = [m - e for m, e in zip(mean, se, strict=True)]
+            high = [m + e for m, e in zip(mean, se, strict=True)]
+            ax.fill_between(steps, low, high, alpha=0.2)
+        if isinstance(probe, int | float):
+            ax.axvline(probe, color="grey", linewidth=0.8, linestyle=":")
+        ax.set_xlabel("finetuning steps")
+        ax.set_title(title, fontsize="medium")
+        ax.grid(alpha=0.3)
+    axes[0].legend(frameon=False, fontsize="small")
+    fig.tight_layout()
+    files = _save(fig, out, "forgetting")
+    plt.close(fig)
+    return files
+
+
 def plot_profiles(report: Report, out: Path) -> list[str]:
     import matplotlib.pyplot as plt
     from rliable import plot_utils
