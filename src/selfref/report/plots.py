@@ -107,7 +107,8 @@ def plot_budgets(report: Report, out: Path, scope: str) -> list[str]:
     budgets = sorted({a.group.pretrain_frames for pts in lines.values() for a in pts})
     fig, ax = plt.subplots(figsize=(5.0, 3.6))
     for label, points in lines.items():
-        x = [budgets.index(a.group.pretrain_frames) for a in points]
+        dodge = 0.04 if points[-1].group.sr else -0.04  # both intervals visible at a budget
+        x = [budgets.index(a.group.pretrain_frames) + dodge for a in points]
         y = [float(a.point[iqm]) for a in points]
         low = [y_ - float(a.interval[0, iqm]) for a, y_ in zip(points, y, strict=True)]
         high = [float(a.interval[1, iqm]) - y_ for a, y_ in zip(points, y, strict=True)]
@@ -118,7 +119,8 @@ def plot_budgets(report: Report, out: Path, scope: str) -> list[str]:
     ax.set_xlabel("Pretraining frames (0: DDPG from scratch)")
     ax.set_ylabel(f"IQM, expert-normalised ({scope_name(scope)})")
     ax.grid(alpha=0.3)
-    ax.legend(frameon=False)
+    # Below the axes: a variant's label (its settings) can be long.
+    ax.legend(frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize="small")
     files = _save(fig, out, f"budgets_{scope}")
     plt.close(fig)
     return files
@@ -200,8 +202,10 @@ def plot_forgetting(report: Report, out: Path) -> list[str]:
         ax.set_xlabel("finetuning steps")
         ax.set_title(title, fontsize="medium")
         ax.grid(alpha=0.3)
-    axes[0].legend(frameon=False, fontsize="small")
     fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, frameon=False, fontsize="small", loc="upper center",
+               bbox_to_anchor=(0.5, 0.0), ncol=min(2, len(labels)))  # fmt: skip
     files = _save(fig, out, "forgetting")
     plt.close(fig)
     return files
