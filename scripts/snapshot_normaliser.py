@@ -124,6 +124,17 @@ def main(argv: list[str] | None = None) -> int:
         writer.writeheader()
         writer.writerows(rows)
     print(f"{len(rows)} runs -> {args.out}")
+    # The secondary measure per setting, all its runs pooled (tasks × seeds), as the report's
+    # `all` rows are: mean ± standard error.
+    groups: dict[tuple[object, object, object], list[float]] = {}
+    for r in rows:
+        value = r.get("intr_return_norm_snapshot")
+        if isinstance(value, float):
+            groups.setdefault((r["agent"], r["sr"], r["pretrain_frames"]), []).append(value)
+    for (agent, sr, frames), values in sorted(groups.items(), key=str):
+        mean, se = mean_se(values)
+        name = f"{agent}{' + SR' if sr else ''} @ {frames}"
+        print(f"{name}: intr_return / snapshot normaliser {mean:.3g} ± {se:.2g} ({len(values)})")
     return 0
 
 
