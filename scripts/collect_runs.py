@@ -33,19 +33,19 @@ def finished_runs(root: Path) -> list[Path]:
 
 def continuity_problem(train_csv: Path) -> str | None:
     """Whether a run's train.csv reads as one uninterrupted run, resumes included: episodes
-    1, 2, 3, … each once, and each row's step the previous one's plus its episode length (a
+    1, 2, 3, … each once, and each row's frame the previous one's plus its episode length (a
     resume that lost or repeated an episode breaks one of the two). None when it does."""
     if not train_csv.is_file():
         return "no train.csv"
     with train_csv.open(newline="") as f:
         rows = list(csv.DictReader(f))
-    step = 0
+    frame = 0  # episode_length counts frames, as `frame` does (steps × action repeat)
     for i, row in enumerate(rows, 1):
         if int(row["episode"]) != i:
             return f"row {i} is episode {row['episode']}"
-        step += int(row["episode_length"])
-        if int(row["step"]) != step:
-            return f"episode {i} ends at step {row['step']}, not {step}"
+        frame += int(row["episode_length"])
+        if int(row["frame"]) != frame:
+            return f"episode {i} ends at frame {row['frame']}, not {frame}"
     return None
 
 
@@ -85,7 +85,7 @@ def main(argv: list[str]) -> None:
     continuous = sum(why is None for why in problems.values())
     lines += [
         f"{continuous} of {len(runs)} runs' train.csv read as one continuous run (episodes 1, "
-        "2, … once each, steps adding up), resumes included (`continuity_problem`).",
+        "2, … once each, frames adding up), resumes included (`continuity_problem`).",
         "",
     ]
     args.dest.mkdir(parents=True, exist_ok=True)
@@ -97,9 +97,12 @@ def main(argv: list[str]) -> None:
         if why is not None:
             print(f"collect_runs: {r}: train.csv is not one continuous run: {why}", file=sys.stderr)
     # The point is to commit them: say so at once if git would silently leave them out.
-    ignored = subprocess.run(["git", "check-ignore", "-q", str(args.dest / "COUNT.md")],
-                             cwd=args.dest, capture_output=True)  # fmt: skip
-    if ignored.returncode == 0:
+    try:
+        ignored = subprocess.run(["git", "check-ignore", "-q", "COUNT.md"], cwd=args.dest,
+                                 capture_output=True).returncode == 0  # fmt: skip
+    except FileNotFoundError:  # no git: nothing to check
+        ignored = False
+    if ignored:
         sys.exit(f"collect_runs: error: {args.dest} is ignored by git (.gitignore): "
                  "nothing copied there can be committed")  # fmt: skip
 

@@ -46,13 +46,30 @@ DOMAIN_ORDER = ("walker", "quadruped", "jaco")
 METRICS = ("IQM", "Optimality gap", "Mean", "Median")
 
 
-def load(root: Path) -> dict[tuple[str, bool, int], list[dict[str, Any]]]:
-    """result.json files with an expert score, by (agent, sr, pretraining frames)."""
-    groups: dict[tuple[str, bool, int], list[dict[str, Any]]] = defaultdict(list)
+Key = tuple[str, bool, int, str]  # agent, SR, pretraining frames, the run's other settings
+
+
+def load(root: Path) -> dict[Key, list[dict[str, Any]]]:
+    """result.json files with an expert score, by (agent, sr, pretraining frames, setting): the
+    setting is the run name (SR's mode and settings) and network size, so that variants (the
+    ablation grids') stay apart, as in the report. A second result of one (group, seed, task)
+    is left out, with a line on stderr."""
+    groups: dict[Key, list[dict[str, Any]]] = defaultdict(list)
+    seen: set[tuple[Key, int, str]] = set()
     for path in sorted(root.rglob("result.json")):
         data = json.loads(path.read_text())
-        if data.get("task") in EXPERT:
-            groups[(data["agent"], bool(data["sr"]), int(data["pretrain_frames"]))].append(data)
+        if data.get("task") not in EXPERT:
+            continue
+        setting = (
+            f"{data.get('run_name') or ''}/{data.get('sr_mode') or ''}/{data.get('hidden_dim')}"
+        )
+        key = (data["agent"], bool(data["sr"]), int(data["pretrain_frames"]), setting)
+        if (key, data["seed"], data["task"]) in seen:
+            print(f"reaggregate: {path}: a second result of its setting, seed and task; left out",
+                  file=sys.stderr)  # fmt: skip
+            continue
+        seen.add((key, data["seed"], data["task"]))
+        groups[key].append(data)
     return groups
 
 
@@ -99,9 +116,11 @@ def mean_se(values: list[float]) -> str:
     return f"{mean:.3g} ± {se:.2g}"
 
 
-def label(key: tuple[str, bool, int]) -> str:
-    agent, sr, frames = key
-    return f"{agent}{' + SR' if sr else ''} @ {frames // 1000}k"
+def label(key: Key, keys: list[Key]) -> str:
+    """agent [+ SR] @ frames, with the setting where other settings share those."""
+    agent, sr, frames, setting = key
+    shared = sum(k[:3] == key[:3] for k in keys) > 1
+    return f"{agent}{' + SR' if sr else ''} @ {frames // 1000}k{f' ({setting})' if shared else ''}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,19 +138,21 @@ def main(argv: list[str] | None = None) -> int:
     for key in sorted(groups):
         scores, seeds, _ = matrix(groups[key])
         if not seeds:
-            print(f"| {label(key)} | 0 | no seed has every task |")
+            print(f"| {label(key, list(groups))} | 0 | no seed has every task |")
             continue
         point, interval = intervals(scores, args.reps, args.seed)
         cells = [f"{p:.3f} [{lo:.3f}, {hi:.3f}]"
                  for p, lo, hi in zip(point, *interval, strict=True)]  # fmt: skip
-        print(f"| {label(key)} | {scores.size} | " + " | ".join(cells) + " |")
+        print(f"| {label(key, list(groups))} | {scores.size} | " + " | ".join(cells) + " |")
     rows = []
     for key in sorted(groups):
         pairs = [r["forgetting"] for r in groups[key] if isinstance(r.get("forgetting"), dict)]
         kl = [p["kl_mean"] for p in pairs if p.get("kl_mean") is not None]
         ret = [p["intr_return_norm"] for p in pairs if p.get("intr_return_norm") is not None]
         if kl or ret:
-            rows.append(f"| {label(key)} | {len(pairs)} | {mean_se(kl)} | {mean_se(ret)} |")
+            rows.append(
+                f"| {label(key, list(groups))} | {len(pairs)} | {mean_se(kl)} | {mean_se(ret)} |"
+            )
     if rows:
         print("\n| group | runs | mean KL | intrinsic return / pretraining |\n|---|---|---|---|")
         print("\n".join(rows))

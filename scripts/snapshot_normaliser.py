@@ -59,8 +59,11 @@ def snapshot_intrinsic_returns(cfg: DictConfig, episodes: int) -> list[float]:
         if ws.pretrain or ws.snapshot is None:
             raise ValueError(f"{cfg.run_dir}: not a finetuning run from a snapshot")
         ws._build()
+        seed_steps = ws.cfg.num_seed_frames // ws.action_repeat
+        if ws.agent.method is not None:  # the finetuning skill, as the run's start sets it
+            ws.agent.method.start_finetune(seed_steps)
         env = envs.make(ws.task, int(cfg.seed) + 20_000, ws.action_repeat)
-        step = max(ws.cfg.num_seed_frames // ws.action_repeat, int(cfg.forgetting_step))
+        step = max(seed_steps, int(cfg.forgetting_step))
         return policy_intrinsic_returns(ws.agent, ws.sr, env, ws._probe_reward, episodes, step)
 
 

@@ -519,6 +519,14 @@ def test_kl_to_the_probe_step_weights_each_episode_by_its_acting_steps(tmp_path:
     (row,) = read_csv(tmp_path / "report" / "forgetting.csv")
     assert row["KL to the probe step"] == "0.4 ± 0.1"  # mean 0.4, std 0.1414 / √2 = 0.1
     assert row["KL from pretrained"] == "1.5 ± 0.5"
+    # At action repeat 2 train.csv's episode_length counts frames (1000 frames = 500 steps).
+    (run / "config.yaml").write_text("num_seed_frames: 1000\naction_repeat: 2\n")
+    lines = ["frame,step,episode,episode_length,forget/kl",
+             "1000,500,1,1000,", "2000,1000,2,1000,0.2", "3000,1500,3,1000,0.4"]  # fmt: skip
+    (run / "train.csv").write_text("\n".join(lines) + "\n")
+    # 500 seed steps: episode 2 (steps 500–1000) acts 500, episode 3 all 500; probe at 3000.
+    got = report.parse_result(run / "result.json").forgetting["kl_mean_to_probe"]
+    assert got == pytest.approx((0.2 * 500 + 0.4 * 500) / 1000)
     # Without train.csv (or without a probe step) there is nothing to rebuild it from.
     (run / "train.csv").unlink()
     assert report.parse_result(run / "result.json").forgetting["kl_mean_to_probe"] is None
@@ -594,8 +602,9 @@ def test_the_independent_reaggregation_gives_the_reports_intervals(tmp_path: Pat
     script = load_script("reaggregate")
     groups = script.load(tmp_path)
     aggregates = {(a.group.agent, a.group.sr, a.group.pretrain_frames): a for a in rep.aggregates}
-    assert set(groups) == set(aggregates) and len(groups) == 4
-    for key, runs in groups.items():
+    assert {k[:3] for k in groups} == set(aggregates) and len(groups) == 4
+    for full_key, runs in groups.items():
+        key = full_key[:3]
         scores, seeds, found = script.matrix(runs)
         assert seeds == ([0, 1] if key == ("rnd", True, 100_000) else [0, 1, 2])
         point, interval = script.intervals(scores, 300, SEED)
@@ -644,3 +653,17 @@ def test_forgetting_curves_average_each_episode_over_the_runs(tmp_path: Path, ca
     assert (tmp_path / "report" / "forgetting.png").is_file()
     page = (tmp_path / "report" / "report.html").read_text()
     assert "Policy change during finetuning, per episode" in page
+
+
+def test_forgetting_figure_with_intrinsic_returns_but_no_kl_yet(tmp_path: Path, capsys):
+    """A run too short for the policy to act after its seed frames logs intrinsic returns but
+    no KL: the figure has the one panel's line and its legend, and the report does not fail."""
+    run = write_result(tmp_path, "rnd", True, "quadruped_walk", 0, 600.0)
+    lines = [
+        "frame,step,episode,episode_length,forget/kl,train/intr_return",
+        "1000,1000,1,1000,,80",
+    ]
+    (run / "train.csv").write_text("\n".join(lines) + "\n")
+    _edit_result(run, forgetting={"kl_mean": None, "pretrain_intr_return": 100.0})
+    run_report(capsys, str(tmp_path), "--reps", "50")
+    assert (tmp_path / "report" / "forgetting.png").is_file()

@@ -66,10 +66,11 @@ def test_collect_runs_refuses_a_destination_git_ignores(tmp_path):
         collect.main([str(tmp_path / "root"), str(dest)])
 
 
-def _train_csv(path: Path, episodes: list[tuple[int, int, int]]) -> Path:
-    """train.csv rows (episode, step at its end, its length)."""
+def _train_csv(path: Path, episodes: list[tuple[int, int, int]], repeat: int = 1) -> Path:
+    """train.csv rows (episode, frame at its end, its length in frames), at action repeat
+    `repeat` (steps = frames / repeat)."""
     lines = ["frame,step,episode,episode_length"]
-    lines += [f"{step},{step},{ep},{length}" for ep, step, length in episodes]
+    lines += [f"{frame},{frame // repeat},{ep},{length}" for ep, frame, length in episodes]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -81,12 +82,12 @@ def test_collect_runs_checks_that_each_train_csv_is_one_continuous_run(tmp_path)
     check = load_script("collect_runs").continuity_problem
     whole = [(1, 1000, 1000), (2, 2000, 1000), (3, 2500, 500)]
     assert check(_train_csv(tmp_path / "a.csv", whole)) is None
+    assert check(_train_csv(tmp_path / "r.csv", whole, repeat=2)) is None  # lengths in frames
     repeated = [(1, 1000, 1000), (2, 2000, 1000), (2, 2000, 1000), (3, 3000, 1000)]
     assert check(_train_csv(tmp_path / "b.csv", repeated)) == "row 3 is episode 2"
     lost_steps = [(1, 1000, 1000), (2, 3000, 1000)]
-    assert (
-        check(_train_csv(tmp_path / "c.csv", lost_steps)) == "episode 2 ends at step 3000, not 2000"
-    )
+    found = check(_train_csv(tmp_path / "c.csv", lost_steps))
+    assert found == "episode 2 ends at frame 3000, not 2000"
     assert check(tmp_path / "missing.csv") == "no train.csv"
     # And the committed runs of the efficiency grid pass it.
     runs = Path(__file__).parent.parent / "results" / "efficiency_quadruped" / "runs"

@@ -77,12 +77,15 @@ def kl_to_probe(run_dir: Path, probe_step: Any) -> float | None:
         return None
     try:
         cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
-        seed_steps = int(cfg["num_seed_frames"]) // int(cfg["action_repeat"])
+        repeat = int(cfg["action_repeat"])
+        seed_steps = int(cfg["num_seed_frames"]) // repeat
         train = pd.read_csv(run_dir / "train.csv", usecols=["step", "episode_length", "forget/kl"])
-    except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        rows = train[(train["step"] <= probe_step) & train["forget/kl"].notna()]
+        # episode_length counts frames; steps are agent steps (frames / action repeat).
+        length = rows["episode_length"] / repeat
+        acting = (rows["step"] - seed_steps).clip(lower=0, upper=length)
+    except (OSError, KeyError, TypeError, ValueError, ZeroDivisionError, yaml.YAMLError):
         return None
-    rows = train[(train["step"] <= probe_step) & train["forget/kl"].notna()]
-    acting = (rows["step"] - seed_steps).clip(lower=0, upper=rows["episode_length"])
     if acting.sum() <= 0:
         return None
     return float((rows["forget/kl"] * acting).sum() / acting.sum())

@@ -203,9 +203,13 @@ def plot_forgetting(report: Report, out: Path) -> list[str]:
         ax.set_title(title, fontsize="medium")
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, frameon=False, fontsize="small", loc="upper center",
-               bbox_to_anchor=(0.5, 0.0), ncol=min(2, len(labels)))  # fmt: skip
+    legend: dict[str, Any] = {}  # one entry per setting, from whichever panel has its line
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    columns = max(1, min(2, len(legend)))
+    fig.legend(list(legend.values()), list(legend), frameon=False, fontsize="small",
+               loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=columns)  # fmt: skip
     files = _save(fig, out, "forgetting")
     plt.close(fig)
     return files

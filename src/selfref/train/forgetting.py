@@ -145,7 +145,9 @@ def policy_intrinsic_returns(
     `IntrinsicReturn` scores the finetuning episode at `forgetting_step`. Right after a
     finetuning run loads its snapshot this is the pretrained policy's own intrinsic return under
     the snapshot's reward model: the forgetting measure's second normaliser (docs/fidelity.md).
-    The method's skill, where it has one, is drawn once per episode (`init_meta`)."""
+    A method's skill comes from its own hooks, as in the loop (`init_meta` at each episode's
+    start, `update_meta` before each action): the caller puts the method in finetuning mode
+    first (`start_finetune`) for the finetuning skill."""
     if not agent.policy_acts(step):
         raise ValueError(f"step {step} is in the uniform seed phase: the policy does not act")
     scorer = IntrinsicReturn(reward_fn, agent.device)
@@ -158,6 +160,9 @@ def policy_intrinsic_returns(
             sr.begin_episode()
         while not time_step.last():
             obs = time_step.observation
+            if agent.method is not None:
+                meta = agent.method.update_meta(meta, step, time_step)
+                skill = meta.get("skill")
             keys = None
             if sr is not None:
                 keys, _ = sr.retrieve(obs, skill, explore=True, store=False, record=False)
