@@ -109,11 +109,14 @@ def test_act_respects_seed_phase_bounds_and_eval_determinism():
         x = torch.as_tensor(obs)[None]
         mean = torch.tanh(ag.actor.policy(ag.actor.trunk(x)))[0].numpy()
     np.testing.assert_allclose(e1, mean, rtol=1e-6, atol=1e-7)
-    # After the seed phase a training action is that mean plus N(0, 0.2²) noise (DDPG_CFG).
+    # After the seed phase a training action is the mean plus N(0, 0.2²) noise (DDPG_CFG). At
+    # the zero state a fresh actor's mean is 0 (zero biases, LayerNorm of zeros is zeros), so
+    # the clamp to [-1, 1] lies 5σ away and does not bend the spread.
+    zero = np.zeros(OBS, np.float32)
+    np.testing.assert_array_equal(ag.act(zero, {}, 500, True), np.zeros(ACT, np.float32))
     torch.manual_seed(0)
-    noisy = np.stack([ag.act(obs, {}, 500, False) for _ in range(2000)])
-    inside = np.abs(noisy).max(1) < 1  # away from the clamp
-    assert np.abs((noisy - mean)[inside].std(0) - 0.2).max() < 0.03
+    noisy = np.stack([ag.act(zero, {}, 500, False) for _ in range(4000)])
+    assert np.abs(noisy.mean(0)).max() < 0.02 and np.abs(noisy.std(0) - 0.2).max() < 0.01
 
 
 def test_init_from_pretrained_copies_actor_and_critic_trunk_only():
