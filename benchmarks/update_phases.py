@@ -26,21 +26,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from sr_overhead import ACTION_DIM, DDPG, OBS_DIM  # the same settings as its benchmarks
 from torch.utils.flop_counter import FlopCounterMode
 
 from selfref.agents import make_agent
 from selfref.replay import Batch
 from selfref.utils import flush_denormals, keep_freed_memory
 
-OBS_DIM = {"walker": 24, "quadruped": 78}
-ACTION_DIM = {"walker": 6, "quadruped": 12}
-DDPG = {
-    "hidden_dim": 256,
-    "lr": 1e-4,
-    "critic_target_tau": 0.01,
-    "stddev_schedule": 0.2,
-    "stddev_clip": 0.3,
-}
 PHASES = ("update_and_reward", "update_critic", "update_actor")
 
 
