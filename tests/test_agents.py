@@ -140,6 +140,11 @@ def test_init_from_pretrained_copies_actor_and_critic_trunk_only():
     trunk0 = flat(fine.critic.trunk).clone()
     fine.init_from_pretrained(pre.snapshot_state_dict(), critic=False)
     torch.testing.assert_close(flat(fine.critic.trunk), trunk0)
+    whole = agent("rnd")  # init.critic_heads: Algorithm 1's φ ← φ_PT, the heads included
+    target0 = flat(whole.critic_target).clone()
+    whole.init_from_pretrained(pre.snapshot_state_dict(), critic_heads=True)
+    torch.testing.assert_close(flat(whole.critic), flat(pre.critic))
+    torch.testing.assert_close(flat(whole.critic_target), target0)
 
 
 def test_init_from_pretrained_copies_protorl_whole_critic_and_method_on_request():

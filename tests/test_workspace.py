@@ -99,6 +99,24 @@ def test_pretrain_then_finetune_writes_documented_outputs(tmp_path, tiny):
     assert state["actor"].keys() == ws.agent.actor.state_dict().keys()
 
 
+def test_init_settings_reach_the_copy_from_the_snapshot(tmp_path, tiny):
+    """`init.*` choose what finetuning copies: URLB's trunk by default, the whole critic with
+    `init.critic_heads=true` (Algorithm 1 read literally), no critic with `init.critic=false`."""
+    pretrain(tmp_path, tiny)
+    snap = snapshot_path(tmp_path / "pretrain", MAZE, "rnd", 0, 2000)
+    critic = torch.load(snap, weights_only=True)["state"]["critic"]
+
+    def copied(ws: Workspace) -> set[str]:
+        ws._build()  # the agent, initialised from the snapshot
+        own = ws.agent.critic.state_dict()
+        return {k for k, v in critic.items() if torch.equal(own[k], v)}
+
+    trunk = {k for k in critic if k.startswith("trunk.")}
+    assert copied(finetune(tmp_path, tiny)) == trunk
+    assert copied(finetune(tmp_path, tiny, **{"init.critic_heads": "true"})) == set(critic)
+    assert copied(finetune(tmp_path, tiny, **{"init.critic": "false"})) == set()
+
+
 def test_ddpg_from_scratch_needs_no_snapshot(tmp_path, tiny):
     ws = finetune(tmp_path, tiny, agent="ddpg", frames=1000)
     result = ws.run()

@@ -110,6 +110,8 @@ class InitConfig:
     """What finetuning takes from the snapshot (URLB's `init_from`; docs/fidelity.md)."""
 
     critic: bool = True  # the critic's trunk (ProtoRL: the whole critic), URLB's init_critic
+    # With `critic`, the Q heads too: the paper's Algorithm 1 read literally (φ ← φ_PT)
+    critic_heads: bool = False
     critic_target: bool = False  # false (URLB): the target critic keeps its fresh weights
     method: bool = True  # the method's own networks (URLB: ProtoRL's only; APS needs them)
 

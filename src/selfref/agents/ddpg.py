@@ -431,6 +431,7 @@ class DDPG:
         critic: bool = True,
         critic_target: bool = False,
         method: bool = True,
+        critic_heads: bool = False,
     ) -> None:
         """URLB's `init_from`: copy the actor (and its encoder: identity for states) and, with
         `critic` (URLB's `init_critic`), the critic's trunk — the whole critic for methods that
@@ -438,12 +439,13 @@ class DDPG:
         target critic before the copy, so it keeps its fresh weights and reaches the copied
         trunk through the soft updates; `critic_target=True` synchronises it with the
         initialised critic instead. `method` loads the method's own networks (URLB copies only
-        ProtoRL's; APS's task regression and the forgetting probes need them). With SR the
-        critic's aggregator comes with its trunk (it is frozen for finetuning), and so do the
-        query policy and the reference memory."""
+        ProtoRL's; APS's task regression and the forgetting probes need them). `critic_heads`
+        copies the whole critic for every method (the paper's Algorithm 1, φ ← φ_PT, read
+        literally). With SR the critic's aggregator comes with its trunk (it is frozen for
+        finetuning), and so do the query policy and the reference memory."""
         self.actor.load_state_dict(state["actor"])
         if critic:
-            whole = self.method is not None and self.method.init_whole_critic
+            whole = critic_heads or (self.method is not None and self.method.init_whole_critic)
             keep = ("",) if whole else ("trunk.", "aggregator.")
             part = {k: v for k, v in state["critic"].items() if k.startswith(keep)}
             missing = [k for k in self.critic.state_dict() if k.startswith(keep) and k not in part]

@@ -15,7 +15,7 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -68,7 +68,7 @@ WRITE_ERRNOS = frozenset(
 
 
 #: `schema.InitConfig`, and what configs written before it existed mean (URLB's values).
-INIT_DEFAULTS = {"critic": True, "critic_target": False, "method": True}
+INIT_DEFAULTS = asdict(schema.InitConfig())
 
 
 def run_agent(cfg: DictConfig, env: envs.Env, device: torch.device) -> DDPG:
