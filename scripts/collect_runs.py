@@ -7,7 +7,8 @@ A run is finished when its `summary.json` (pretraining) or `result.json` (finetu
 Its small files (that marker, `config.yaml`, `train.csv`, `eval.csv`) are copied to the same
 path below the destination; snapshots, checkpoints, replay, logs and videos never are. A run
 already collected is copied again only if its marker changed. `COUNT.md` in the destination
-says how many runs are finished, per stage directory, out of `--expect`.
+says how many runs are finished, per stage directory, out of `--expect`, and how long each
+trained (`training_hours`).
 """
 
 from __future__ import annotations
@@ -49,6 +50,21 @@ def continuity_problem(train_csv: Path) -> str | None:
     return None
 
 
+def training_hours(train_csv: Path) -> float | None:
+    """A run's training wall-clock in hours, resumes included: each train.csv row's episode
+    frames over the FPS logged with it (the logger's FPS is the frames since the previous row
+    over the time since it, and after a resume the frames since the resume: that part's rate
+    then stands for the whole episode), summed. Evaluation episodes are not in it. None
+    without the columns."""
+    if not train_csv.is_file():
+        return None
+    with train_csv.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or "fps" not in rows[0]:
+        return None
+    return sum(int(r["episode_length"]) / float(r["fps"]) for r in rows) / 3600
+
+
 def collect(root: Path, dest: Path) -> tuple[list[Path], list[Path]]:
     """Returns (all finished runs, the ones copied now), as paths relative to `root`."""
     runs, copied = [], []
@@ -80,7 +96,17 @@ def main(argv: list[str]) -> None:
     total = f" of {args.expect}" if args.expect else ""
     lines = [f"# Finished runs: {len(runs)}{total}", ""]
     lines += [f"- `{stage}/`: {n}" for stage, n in sorted(stages.items())]
-    lines += ["", *(f"    {r}" for r in runs), ""]
+    hours = {r: training_hours(args.root / r / "train.csv") for r in runs}
+    lines += ["", "| run | training hours |", "|---|---|"]
+    lines += [f"| {r} | {'' if h is None else f'{h:.2f}'} |" for r, h in hours.items()]
+    known = [h for h in hours.values() if h is not None]
+    lines += [
+        "",
+        f"Training time so far: {sum(known):.1f} h of one core (each run's episode frames over "
+        "its logged FPS, summed over train.csv: resumes included, evaluation left out; the grid "
+        "runs two side by side).",
+        "",
+    ]
     problems = {r: continuity_problem(args.root / r / "train.csv") for r in runs}
     continuous = sum(why is None for why in problems.values())
     lines += [

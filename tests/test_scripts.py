@@ -93,3 +93,14 @@ def test_collect_runs_checks_that_each_train_csv_is_one_continuous_run(tmp_path)
     runs = Path(__file__).parent.parent / "results" / "efficiency_quadruped" / "runs"
     for train in sorted(runs.rglob("train.csv")):
         assert check(train) is None, train
+
+
+def test_collect_runs_sums_a_runs_training_time_over_its_resumes(tmp_path):
+    """Each row's FPS covers the frames since the previous row, so 1000 frames at 20 FPS and
+    500 at 10 FPS took 50 s + 50 s, whatever stops came between them."""
+    hours = load_script("collect_runs").training_hours
+    train = tmp_path / "train.csv"
+    train.write_text("frame,episode,episode_length,fps\n1000,1,1000,20.0\n1500,2,500,10.0\n")
+    assert hours(train) == pytest.approx(100 / 3600)
+    assert hours(_train_csv(tmp_path / "nofps.csv", [(1, 1000, 1000)])) is None
+    assert hours(tmp_path / "missing.csv") is None
