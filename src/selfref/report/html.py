@@ -19,6 +19,7 @@ from selfref.report.plots import (
     plot_tasks,
 )
 from selfref.report.tables import (
+    FORGETTING_NOTE,
     aggregate_rows,
     aggregates_csv,
     aggregates_latex,
@@ -95,7 +96,9 @@ def _write_tables(report: Report, out: Path, files: list[str]) -> _Tables:
         profiles_csv(report, out / "profiles.csv")
         files += ["aggregates.md", "aggregates.tex", "aggregates.csv", "profiles.csv"]
     if tables.forgetting[1]:
-        (out / "forgetting.md").write_text(markdown_table(*tables.forgetting))
+        (out / "forgetting.md").write_text(
+            markdown_table(*tables.forgetting) + "\n" + FORGETTING_NOTE + "\n"
+        )
         write_csv(out / "forgetting.csv", *tables.forgetting)
         files += ["forgetting.md", "forgetting.csv"]
     return tables
@@ -137,6 +140,7 @@ def _markdown(report: Report, method: str, tables: _Tables, plots: list[tuple[st
     md += ["## Per-task scores", "", markdown_table(*tables.score)]
     if tables.forgetting[1]:
         md += ["## Policy change during finetuning", "", markdown_table(*tables.forgetting)]
+        md += [FORGETTING_NOTE, ""]
     md += ["## Plots", ""]
     md += [f"![{title}]({png})\n" for title, png in plots]
     return "\n".join(md)
@@ -172,6 +176,7 @@ def _page(
     ]
     if tables.forgetting[1]:
         page += ["<h2>Policy change during finetuning</h2>", html_table(*tables.forgetting)]
+        page += [f"<p>{html.escape(FORGETTING_NOTE)}</p>"]
     page += ["<h2>Plots</h2>"]
     for title, png in plots:
         page += [f"<h3>{html.escape(title)}</h3>", _embed(out / png)]

@@ -233,6 +233,14 @@ def _mean_se(values: Sequence[float]) -> str:
     return f"{mean:.3g} ± {float(np.std(values, ddof=1)) / math.sqrt(len(values)):.2g}"
 
 
+#: Printed under the policy-change table: which KL it is, for a comparison with the paper's.
+FORGETTING_NOTE = (
+    "KL: of the policy's whole action distribution, N(μ(s), σ² I), so a sum over the A action "
+    "dimensions; divided by A (12 at quadruped) it is a per-dimension value. The paper does not "
+    "say which of the two its table gives."
+)
+
+
 def forgetting_rows(report: Report) -> tuple[list[str], list[list[str]]]:
     """The paper's policy-change table from `forgetting=true` finetunes: per method setting and
     task, the mean KL from the pretrained policy over finetuning and up to the probe's episode
