@@ -104,3 +104,87 @@ def test_collect_runs_sums_a_runs_training_time_over_its_resumes(tmp_path):
     assert hours(train) == pytest.approx(100 / 3600)
     assert hours(_train_csv(tmp_path / "nofps.csv", [(1, 1000, 1000)])) is None
     assert hours(tmp_path / "missing.csv") is None
+
+
+def _run_outputs(path: Path, loss: str = "0.25", fps: str = "40.0", score: float = 500.0) -> Path:
+    path.mkdir(parents=True)
+    (path / "train.csv").write_text(
+        f"frame,fps,time/update_ms,train/critic_loss\n1000,{fps},3,{loss}\n"
+    )
+    (path / "eval.csv").write_text("frame,episode_reward\n0,12.5\n")
+    (path / "result.json").write_text(f'{{"score": {score}}}')
+    (path / "config.yaml").write_text(f"seed: 0\ntorch_threads: 1\nrun_dir: {path}\n")
+    return path
+
+
+def test_rerun_compares_a_rerun_cell_for_cell_apart_from_the_clock(tmp_path):
+    """A rerun matches when every cell and the score are equal as written; the wall-clock
+    columns and the run's own paths may differ, a setting or any other cell may not."""
+    difference = load_script("rerun").difference
+    committed = _run_outputs(tmp_path / "committed")
+    assert difference(committed, _run_outputs(tmp_path / "same", fps="12.0")) is None
+    found = difference(committed, _run_outputs(tmp_path / "loss", loss="0.2500001"))
+    assert found == "train.csv row 1 (train/critic_loss): 0.2500001, committed 0.25"
+    found = difference(committed, _run_outputs(tmp_path / "score", score=500.5))
+    assert found == "score 500.5, committed 500.0"
+    threads = _run_outputs(tmp_path / "threads")
+    (threads / "config.yaml").write_text("seed: 0\ntorch_threads: 2\n")
+    assert difference(committed, threads).startswith("config.yaml: torch_threads=2, committed 1")
+    newer = _run_outputs(tmp_path / "newer")  # a setting added since, at its default
+    (newer / "config.yaml").write_text("seed: 0\ntorch_threads: 1\ninit:\n  critic_heads: false\n")
+    assert difference(committed, newer) is None
+    (newer / "eval.csv").unlink()
+    assert difference(committed, newer) == "the rerun wrote no eval.csv"
+
+
+#: The efficiency grid at a toy scale (docs/results.md's rehearsal): RND runs of 2000 frames.
+TOY_GRID = [
+    "pretrain.num_train_frames=2000",
+    "pretrain.snapshots=[2000]",
+    "finetune.snapshot_ts=2000",
+    "finetune.num_train_frames=2000",
+    "finetune.forgetting_step=500",
+    "finetune.eval_every_frames=1000",
+    "finetune.num_eval_episodes=1",
+    "num_seed_frames=500",
+    "ddpg.hidden_dim=32",
+    "ddpg.batch_size=32",
+    "replay.capacity=20000",
+    "action_repeat=2",
+    "tensorboard=false",
+    "torch_threads=1",
+]
+
+
+@pytest.mark.slow  # four quadruped runs of 2000 frames (≈ 1 min)
+def test_rerun_repeats_a_finetune_and_its_pretraining_and_finds_a_changed_cell(tmp_path, capsys):
+    """The grid's commands, rerun under another root, write what was committed (seeded runs
+    on CPU are deterministic); the snapshot comes from rerunning its pretraining; a committed
+    cell that the rerun does not reproduce is named and fails the check."""
+    from selfref import sweep
+
+    fine = "finetune/quadruped_walk/rnd/pt2000/seed0"
+    first = tmp_path / "first"
+    plan = sweep.plan("efficiency_quadruped", [f"root_dir={first}", *TOY_GRID])
+    wanted = {first / "efficiency_quadruped" / r for r in ("pretrain/quadruped/rnd/seed0", fine)}
+    for run in plan.runs:
+        if run.run_dir in wanted:
+            assert sweep.run_process(run, tmp_path / f"{run.phase}.log") == 0
+    committed = tmp_path / "committed"
+    load_script("collect_runs").main([str(first / "efficiency_quadruped"), str(committed)])
+    rerun = load_script("rerun").main
+    args = ["efficiency_quadruped", str(committed), fine, "--root", str(tmp_path / "again")]
+    rerun([*args, *TOY_GRID])
+    out = capsys.readouterr().out
+    assert "pretrain/quadruped/rnd/seed0: matches the committed run" in out
+    assert f"{fine}: matches the committed run" in out
+    train = committed / fine / "train.csv"
+    lines = train.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[1].split(",")
+    col = header.index("episode_reward")
+    cells[col] = "0.5"
+    train.write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    with pytest.raises(SystemExit, match="1 run"):
+        rerun([*args, *TOY_GRID])  # both finished already: compared as they are
+    assert "train.csv row 1 (episode_reward): " in capsys.readouterr().out
