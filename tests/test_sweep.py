@@ -357,6 +357,29 @@ def test_finished_runs_are_skipped(tmp_path):
     assert {r.key for r in again.todo} == {r.key for r in plan.runs} - skipped
 
 
+def test_the_dry_run_says_how_far_started_runs_are_and_whether_they_run(tmp_path):
+    """A run with a train.csv is started: its last row's frame out of its config's frames, and
+    running while a live process of this host holds its lock, else waiting to resume."""
+    import socket
+
+    args = ["efficiency_quadruped", f"root_dir={tmp_path}"]
+    _, plan = dry_run(args)
+    running, stopped = plan.runs[0], plan.runs[1]
+    for run in (running, stopped):
+        touch(run.run_dir / "config.yaml", "num_train_frames: 100010\n")
+        (run.run_dir / "train.csv").write_text("frame,episode\n1000,1\n2000,2\n")
+    host = socket.gethostname()
+    (running.run_dir / ".lock").write_text(f"pid {os.getpid()} on {host} since today\n")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    (stopped.run_dir / ".lock").write_text(f"pid {dead} on {host} since yesterday\n")
+    text, _ = dry_run(args)
+    where = "frame 2,000 of 100,010"
+    assert f"started: {running.run_dir}: {where}, running (pid {os.getpid()})" in text
+    assert f"started: {stopped.run_dir}: {where}, stopped: resumes from its checkpoint" in text
+    assert text.count("started: ") == 2
+
+
 def test_a_missing_snapshot_nobody_writes_is_a_one_line_error(tmp_path, capsys):
     args = ["ablation_budget", "seed=0", "sr=off", f"root_dir={tmp_path}", "--dry-run"]
     (pre,) = [r for r in sweep.plan(*args[:1], args[1:4]).runs if r.phase == "pretrain"]

@@ -87,7 +87,8 @@ other phase; hydra.launcher.<key>=<value> sets the Slurm job (the submitit launc
   --launcher pool    N runs side by side (--workers, default: one per CPU core), logs in
                      <root_dir>/sweep_logs/
   --launcher slurm   job arrays through submitit; finetune jobs depend on their pretraining job
-  --dry-run          print the runs (counts and the first commands) and launch nothing
+  --dry-run          print the runs (counts, how far started ones are, the first commands)
+                     and launch nothing
 """
 
 
@@ -794,9 +795,38 @@ def _submit(sub: Submission, params: Mapping[str, Any], after_id: str | None) ->
 
 
 # -------------------------------------------------------------------------------------------- cli
+def progress(run: Run) -> str | None:
+    """How far a started, unfinished run is — the frame of its last train.csv row out of its
+    config's `num_train_frames` — and whether a live process holds its lock (`RunLock` names
+    the holder) or it waits to resume from its checkpoint; None when it has not started."""
+    import csv
+    import socket
+
+    import yaml
+
+    train = run.run_dir / "train.csv"
+    if not train.is_file():
+        return None
+    try:
+        with train.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        frame = int(rows[-1]["frame"]) if rows else 0
+        total = int(yaml.safe_load((run.run_dir / "config.yaml").read_text())["num_train_frames"])
+    except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        return None
+    state = "stopped: resumes from its checkpoint"
+    try:
+        holder = (run.run_dir / ".lock").read_text().split()  # pid <pid> on <host> since …
+        if holder[3] == socket.gethostname() and Path(f"/proc/{int(holder[1])}").exists():
+            state = f"running (pid {holder[1]})"
+    except (OSError, IndexError, ValueError):
+        pass
+    return f"frame {frame:,} of {total:,}, {state}"
+
+
 def describe(plan: Plan, first: int = 3) -> str:
-    """Per stage: how many runs, finished, to run (and waiting for a snapshot); the first
-    commands to run."""
+    """Per stage: how many runs, finished, to run (and waiting for a snapshot); how far the
+    started ones are; the first commands to run."""
     lines = []
     todo = {r.key for r in plan.todo}
     for stage in plan.stages:
@@ -809,6 +839,10 @@ def describe(plan: Plan, first: int = 3) -> str:
             waiting = sum(r.snapshot is not None and not r.snapshot.exists() for r in left)
             line += f" ({waiting} waiting for a snapshot)"
         lines.append(line)
+        for r in left:
+            where = progress(r)
+            if where is not None:
+                lines.append(f"  started: {r.run_dir}: {where}")
         lines += [f"  {r.command()}" for r in left[:first]]
         if first and len(left) > first:
             lines.append(f"  ... {len(left) - first} more")
