@@ -8,7 +8,7 @@ Its small files (that marker, `config.yaml`, `train.csv`, `eval.csv`) are copied
 path below the destination; snapshots, checkpoints, replay, logs and videos never are. A run
 already collected is copied again only if its marker changed. `COUNT.md` in the destination
 says how many runs are finished, per stage directory, out of `--expect`, and how long each
-trained (`training_hours`).
+ran (`training_hours`).
 """
 
 from __future__ import annotations
@@ -51,11 +51,11 @@ def continuity_problem(train_csv: Path) -> str | None:
 
 
 def training_hours(train_csv: Path) -> float | None:
-    """A run's training wall-clock in hours, resumes included: each train.csv row's episode
-    frames over the FPS logged with it (the logger's FPS is the frames since the previous row
-    over the time since it, and after a resume the frames since the resume: that part's rate
-    then stands for the whole episode), summed. Evaluation episodes are not in it. None
-    without the columns."""
+    """A run's wall-clock time in hours, resumes included: each train.csv row's episode frames
+    over the FPS logged with it, summed. The logger's FPS is the frames since the previous row
+    over the time since it (after a resume, the frames since the resume: that part's rate then
+    stands for the whole episode), so a finetune's evaluations, which run between rows, are in
+    it; what a stop lost after the last checkpoint is not. None without the columns."""
     if not train_csv.is_file():
         return None
     with train_csv.open(newline="") as f:
@@ -97,14 +97,14 @@ def main(argv: list[str]) -> None:
     lines = [f"# Finished runs: {len(runs)}{total}", ""]
     lines += [f"- `{stage}/`: {n}" for stage, n in sorted(stages.items())]
     hours = {r: training_hours(args.root / r / "train.csv") for r in runs}
-    lines += ["", "| run | training hours |", "|---|---|"]
+    lines += ["", "| run | hours |", "|---|---|"]
     lines += [f"| {r} | {'' if h is None else f'{h:.2f}'} |" for r, h in hours.items()]
     known = [h for h in hours.values() if h is not None]
     lines += [
         "",
-        f"Training time so far: {sum(known):.1f} h of one core (each run's episode frames over "
-        "its logged FPS, summed over train.csv: resumes included, evaluation left out; the grid "
-        "runs two side by side).",
+        f"Time so far: {sum(known):.1f} h of one core (each run's episode frames over its "
+        "logged FPS, summed over train.csv: its wall-clock time with evaluations and resumes, "
+        "without what stops lost after a checkpoint; the grid runs two side by side).",
         "",
     ]
     problems = {r: continuity_problem(args.root / r / "train.csv") for r in runs}

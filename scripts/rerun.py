@@ -4,13 +4,16 @@ few runs are rerun from their commands and must match their committed scores on 
     python scripts/rerun.py efficiency_quadruped results/efficiency_quadruped/runs \
         finetune/quadruped_walk/rnd/pt100000/seed0 --root /tmp/rerun torch_threads=1
 
-Each RUN is a path below the committed directory (as `scripts/collect_runs.py` filed it). The
-commands are the grid's own (`selfref sweep <grid> --dry-run` prints them), with `root_dir` set
-to `--root` and the key=value overrides the grid ran with; a finetune whose snapshot is not
-under `--root` yet gets its pretraining run first (snapshots are never committed). Each run
-then goes through `selfref <phase>` in a process of its own, and its train.csv, eval.csv and
-score are compared with the committed ones cell for cell, the wall-clock columns aside. Exit
-status 1 when a run differs (the first differing cell is named), 0 when all match.
+Each RUN is a path below the committed directory (as `scripts/collect_runs.py` filed it:
+below root_dir, or below root_dir/<grid> for grids filed there). The commands are the grid's
+own (`selfref sweep <grid> --dry-run` prints them), with `root_dir` set to `--root` and the
+key=value overrides the grid ran with; a finetune whose snapshot is not under `--root` yet gets
+its pretraining run first (snapshots are never committed). Before anything runs, each run's
+composed settings are checked against its committed config.yaml (a forgotten override is one
+line, not hours of rerun). Each run then goes through `selfref <phase>` in a process of its
+own, and its config.yaml, train.csv, eval.csv and score are compared with the committed ones
+cell for cell, the wall-clock columns aside. Exit status 1 when a run differs (the first
+difference is named), 0 when all match.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -36,21 +40,21 @@ def rows(path: Path) -> list[dict[str, str]]:
 PLACES = ("root_dir", "run_dir", "pretrain_dir")
 
 
+def flatten(node: object, prefix: str = "") -> dict[str, object]:
+    """A nested config as {dotted key: leaf}."""
+    if not isinstance(node, dict):
+        return {prefix[:-1]: node}
+    flat: dict[str, object] = {}
+    for k, v in node.items():
+        flat.update(flatten(v, f"{prefix}{k}."))
+    return flat
+
+
 def settings(path: Path) -> dict[str, object]:
     """config.yaml flattened to dotted keys, without the paths."""
     import yaml
 
-    flat: dict[str, object] = {}
-
-    def walk(node: object, prefix: str) -> None:
-        if isinstance(node, dict):
-            for k, v in node.items():
-                walk(v, f"{prefix}{k}.")
-        else:
-            flat[prefix[:-1]] = node
-
-    walk(yaml.safe_load(path.read_text()), "")
-    return {k: v for k, v in flat.items() if k not in PLACES}
+    return {k: v for k, v in flatten(yaml.safe_load(path.read_text())).items() if k not in PLACES}
 
 
 def difference(committed: Path, rerun: Path) -> str | None:
@@ -86,46 +90,105 @@ def difference(committed: Path, rerun: Path) -> str | None:
     return None
 
 
+def planned_settings(run: object) -> dict[str, object]:
+    """The run's config as its command composes it (what its config.yaml will hold), flattened;
+    {} where it cannot be composed here."""
+    import yaml
+    from omegaconf import OmegaConf
+
+    from selfref import sweep
+    from selfref.config import hydra_context
+
+    try:
+        with hydra_context():
+            cfg = sweep._Composer()(run.phase, run.overrides)  # type: ignore[attr-defined]
+            text = OmegaConf.to_yaml(cfg, resolve=True)
+    except Exception:  # e.g. an interpolation only a Hydra app resolves: checked afterwards
+        return {}
+    return flatten(yaml.safe_load(text))
+
+
 def main(argv: list[str]) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("grid", help="the grid the runs belong to, e.g. efficiency_quadruped")
     p.add_argument("committed", type=Path, help="where they were committed: results/<grid>/runs")
-    p.add_argument("runs", nargs="+", help="runs below it, e.g. pretrain/quadruped/rnd/seed0")
+    p.add_argument("items", nargs="+", metavar="RUN|key=value",
+                   help="runs below COMMITTED (pretrain/quadruped/rnd/seed0) and the overrides "
+                        "the grid ran with (torch_threads=1)")  # fmt: skip
     p.add_argument("--root", type=Path, required=True, help="root_dir for the reruns")
-    args, overrides = p.parse_known_args(argv)
-    bad = [o for o in overrides if "=" not in o or o.startswith("root_dir=")]
-    if bad:
-        sys.exit(f"rerun: error: {bad[0]!r} is not a key=value override (root_dir is --root)")
-    missing = [r for r in args.runs if not (args.committed / r).is_dir()]
+    args, rest = p.parse_known_args(argv)  # items after --root come back here
+    if any(r.startswith("-") for r in rest):
+        p.error(f"unrecognized arguments: {' '.join(r for r in rest if r.startswith('-'))}")
+    runs = [i for i in [*args.items, *rest] if "=" not in i]
+    overrides = [i for i in [*args.items, *rest] if "=" in i]
+    placed = [o for o in overrides if o.split("=", 1)[0].lstrip("+~").endswith("root_dir")]
+    if placed:
+        sys.exit(f"rerun: error: {placed[0]!r}: the reruns' root_dir is --root")
+    if not runs:
+        sys.exit("rerun: error: name at least one committed run, e.g. pretrain/quadruped/rnd/seed0")
+    missing = [r for r in runs if not (args.committed / r).is_dir()]
     if missing:
         sys.exit(f"rerun: error: no committed run {args.committed / missing[0]}")
 
     from selfref import sweep  # after the argument checks: it imports torch and Hydra
 
-    root = args.root.resolve()
+    # Absolute, not resolved: a symlink under --root stays where the plan puts it.
+    root = Path(os.path.abspath(args.root))
     plan = sweep.plan(args.grid, [f"root_dir={root}", *overrides])
-    by_dir = {run.run_dir.resolve(): run for run in plan.runs}
-    producers = {path.resolve(): run for run in plan.runs for path in run.produces}
+    # Grids file their runs under root_dir/<grid>/ (efficiency_quadruped) or root_dir/ (main).
+    by_rel: dict[Path, sweep.Run] = {}
+    for run in plan.runs:
+        rel = Path(os.path.abspath(run.run_dir)).relative_to(root)
+        by_rel[rel] = run
+        if rel.parts[0] == plan.grid:
+            by_rel[Path(*rel.parts[1:])] = run
+    committed_rel = {id(run): rel for rel, run in by_rel.items() if (args.committed / rel).is_dir()}
+    producers = {os.path.abspath(path): run for run in plan.runs for path in run.produces}
     todo: list[tuple[str, sweep.Run]] = []
-    for rel in args.runs:
-        run = by_dir.get((root / plan.grid / rel).resolve())
+    for rel in runs:
+        run = by_rel.get(Path(rel))
         if run is None:
             sys.exit(f"rerun: error: {rel} is not a run of {plan.grid} (selfref sweep --dry-run)")
         if run.snapshot is not None and not run.snapshot.exists():
-            todo.append(("for its snapshot", producers[run.snapshot.resolve()]))
+            producer = producers.get(os.path.abspath(run.snapshot))
+            if producer is None:
+                sys.exit(
+                    f"rerun: error: {rel} needs {run.snapshot}, which no run of {plan.grid} "
+                    "writes: name the whole grid, or put the snapshot there"
+                )
+            todo.append(("for its snapshot", producer))
         todo.append(("", run))
-    failed = 0
     reasons: dict[sweep.Run, str] = {}
     for why, run in todo:  # a snapshot two finetunes share is made once
         reasons.setdefault(run, why)
+    # The settings first: a forgotten override found after hours of rerunning is hours lost.
+    for run in reasons:
+        if id(run) not in committed_rel or run.done:
+            continue
+        old = settings(args.committed / committed_rel[id(run)] / "config.yaml")
+        new = planned_settings(run)
+        changed = [k for k in old if k in new and old[k] != new[k]]
+        # A setting the committed run did not have ran at its default: setting it is a change.
+        for item in overrides:
+            key = item.split("=", 1)[0].lstrip("+~").removeprefix(f"{run.phase}.")
+            if key not in old and any(k == key or k.startswith(f"{key}.") for k in new):
+                sys.exit(f"rerun: error: {committed_rel[id(run)]} ran before {key} existed (at "
+                         f"its default): leave {item!r} out")  # fmt: skip
+        if changed:
+            k = changed[0]
+            sys.exit(
+                f"rerun: error: {committed_rel[id(run)]} ran with {k}={old[k]!r}, the rerun "
+                f"would have {new[k]!r}: pass {k}={old[k]}"
+            )
+    failed = 0
     for run, why in reasons.items():
         print(f"rerun: {run.command()}  {why}".rstrip(), flush=True)
         if run.done:
             print(f"rerun: {run.run_dir} is finished already: compared as it is", flush=True)
         elif sweep.run_process(run, sweep.log_path(run)) != 0:
             sys.exit(f"rerun: error: the run failed; its log: {sweep.log_path(run)}")
-        rel = run.run_dir.resolve().relative_to(root / plan.grid)
-        if not (args.committed / rel).is_dir():
+        rel = committed_rel.get(id(run))
+        if rel is None:
             continue  # a pretraining run that was not asked for and is not committed
         found = difference(args.committed / rel, run.run_dir)
         print(f"rerun: {rel}: {'matches the committed run' if found is None else found}")

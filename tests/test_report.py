@@ -439,7 +439,7 @@ def test_forgetting_measures_are_tabled_with_standard_errors(tmp_path: Path, cap
     assert rows[0]["seeds"] == "3"
     assert "Policy change during finetuning" in (tmp_path / "report" / "report.html").read_text()
     # Which KL it is (a sum over the action dimensions), next to the table and in the page.
-    for name in ("forgetting.md", "report.md"):
+    for name in ("forgetting.md", "report.md", "report.html"):
         assert "a sum over the A action dimensions" in (tmp_path / "report" / name).read_text()
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import subprocess
 from pathlib import Path
 
@@ -102,6 +103,12 @@ def test_collect_runs_sums_a_runs_training_time_over_its_resumes(tmp_path):
     train = tmp_path / "train.csv"
     train.write_text("frame,episode,episode_length,fps\n1000,1,1000,20.0\n1500,2,500,10.0\n")
     assert hours(train) == pytest.approx(100 / 3600)
+    # On a committed run that never stopped it is the run's own clock, evaluations included.
+    runs = Path(__file__).parent.parent / "results" / "efficiency_quadruped" / "runs"
+    fine = runs / "finetune" / "quadruped_walk" / "rnd" / "pt100000" / "seed0" / "train.csv"
+    with fine.open(newline="") as f:
+        total_time = float(list(csv.DictReader(f))[-1]["total_time"])
+    assert hours(fine) * 3600 == pytest.approx(total_time, rel=1e-3)
     assert hours(_train_csv(tmp_path / "nofps.csv", [(1, 1000, 1000)])) is None
     assert hours(tmp_path / "missing.csv") is None
 
@@ -174,6 +181,10 @@ def test_rerun_repeats_a_finetune_and_its_pretraining_and_finds_a_changed_cell(t
     load_script("collect_runs").main([str(first / "efficiency_quadruped"), str(committed)])
     rerun = load_script("rerun").main
     args = ["efficiency_quadruped", str(committed), fine, "--root", str(tmp_path / "again")]
+    forgot = [o for o in TOY_GRID if o != "ddpg.batch_size=32"]  # found before anything runs
+    with pytest.raises(SystemExit, match=r"ran with ddpg\.batch_size=32, the rerun would"):
+        rerun([*args, *forgot])
+    assert not (tmp_path / "again" / "efficiency_quadruped").exists()
     rerun([*args, *TOY_GRID])
     out = capsys.readouterr().out
     assert "pretrain/quadruped/rnd/seed0: matches the committed run" in out

@@ -358,26 +358,33 @@ def test_finished_runs_are_skipped(tmp_path):
 
 
 def test_the_dry_run_says_how_far_started_runs_are_and_whether_they_run(tmp_path):
-    """A run with a train.csv is started: its last row's frame out of its config's frames, and
-    running while a live process of this host holds its lock, else waiting to resume."""
-    import socket
+    """A run with a train.csv is started: its last row's frame out of its config's frames;
+    running while a process holds its flock (the lock file's text outlives its holder),
+    otherwise stopped, to resume from its checkpoint or, without one, to start again."""
+    from selfref.utils import RunLock
 
     args = ["efficiency_quadruped", f"root_dir={tmp_path}"]
     _, plan = dry_run(args)
-    running, stopped = plan.runs[0], plan.runs[1]
-    for run in (running, stopped):
+    running, resumable, restarts = plan.runs[:3]
+    for run in (running, resumable, restarts):
         touch(run.run_dir / "config.yaml", "num_train_frames: 100010\n")
         (run.run_dir / "train.csv").write_text("frame,episode\n1000,1\n2000,2\n")
-    host = socket.gethostname()
-    (running.run_dir / ".lock").write_text(f"pid {os.getpid()} on {host} since today\n")
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
-    (stopped.run_dir / ".lock").write_text(f"pid {dead} on {host} since yesterday\n")
-    text, _ = dry_run(args)
+    touch(resumable.run_dir / "checkpoint.pt", "")
+    lock = RunLock(running.run_dir)
+    lock.acquire()
+    stale = RunLock(resumable.run_dir)  # its text stays after the lock is dropped
+    stale.acquire()
+    stale.release()
+    try:
+        text, _ = dry_run(args)
+    finally:
+        lock.release()
     where = "frame 2,000 of 100,010"
     assert f"started: {running.run_dir}: {where}, running (pid {os.getpid()})" in text
-    assert f"started: {stopped.run_dir}: {where}, stopped: resumes from its checkpoint" in text
-    assert text.count("started: ") == 2
+    assert f"started: {resumable.run_dir}: {where}, stopped: resumes from its checkpoint" in text
+    assert f"started: {restarts.run_dir}: {where}, stopped before its first checkpoint" in text
+    assert text.count("started: ") == 3
+    assert f"started: {running.run_dir}: {where}, stopped" in dry_run(args)[0]  # released
 
 
 def test_a_missing_snapshot_nobody_writes_is_a_one_line_error(tmp_path, capsys):

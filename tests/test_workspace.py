@@ -115,6 +115,8 @@ def test_init_settings_reach_the_copy_from_the_snapshot(tmp_path, tiny):
     assert copied(finetune(tmp_path, tiny)) == trunk
     assert copied(finetune(tmp_path, tiny, **{"init.critic_heads": "true"})) == set(critic)
     assert copied(finetune(tmp_path, tiny, **{"init.critic": "false"})) == set()
+    with pytest.raises(ConfigError, match=r"init\.critic_heads=true .* needs init\.critic=true"):
+        finetune(tmp_path, tiny, **{"init.critic": "false", "init.critic_heads": "true"})
 
 
 def test_ddpg_from_scratch_needs_no_snapshot(tmp_path, tiny):

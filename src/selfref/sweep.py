@@ -814,14 +814,39 @@ def progress(run: Run) -> str | None:
         total = int(yaml.safe_load((run.run_dir / "config.yaml").read_text())["num_train_frames"])
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
         return None
-    state = "stopped: resumes from its checkpoint"
+    from selfref.train.checkpoint import CHECKPOINT_NAME
+
+    if (run.run_dir / CHECKPOINT_NAME).exists():
+        state = "stopped: resumes from its checkpoint"
+    else:
+        state = "stopped before its first checkpoint: starts again from frame 0"
     try:
         holder = (run.run_dir / ".lock").read_text().split()  # pid <pid> on <host> since …
-        if holder[3] == socket.gethostname() and Path(f"/proc/{int(holder[1])}").exists():
-            state = f"running (pid {holder[1]})"
-    except (OSError, IndexError, ValueError):
-        pass
+    except OSError:
+        holder = []
+    if len(holder) > 3 and holder[3] != socket.gethostname():
+        state = f"its lock names {holder[3]}, not this host: not checked from here"
+    else:
+        pid = flock_holder(run.run_dir / ".lock")
+        if pid is not None:
+            state = f"running (pid {pid})"
     return f"frame {frame:,} of {total:,}, {state}"
+
+
+def flock_holder(path: Path) -> int | None:
+    """The pid of the process holding a `flock` on `path` (`RunLock`), from the kernel's
+    /proc/locks (the lock file's text outlives its holder, and a pid is reused); None when no
+    process holds one, or on a system without /proc/locks."""
+    try:
+        inode = path.stat().st_ino
+        locks = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return None
+    for line in locks:  # "1: FLOCK  ADVISORY  WRITE 5839 fe:00:5554181 0 EOF"
+        fields = line.split()
+        if len(fields) > 5 and fields[1] == "FLOCK" and fields[5].rsplit(":", 1)[-1] == str(inode):
+            return int(fields[4])
+    return None
 
 
 def describe(plan: Plan, first: int = 3) -> str:

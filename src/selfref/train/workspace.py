@@ -137,6 +137,11 @@ class Workspace:
         self.init: dict[str, bool] = {}
         for key, default in INIT_DEFAULTS.items():
             self.init[key] = OmegaConf.select(cfg, f"init.{key}", default=default)
+        if self.init["critic_heads"] and not self.init["critic"]:
+            raise ConfigError(
+                "init.critic_heads=true copies the critic's Q heads along with its trunk; it "
+                "needs init.critic=true (init.critic=false copies no critic)"
+            )
         self.urlb_sampling = OmegaConf.select(cfg, "replay.urlb_sampling", default=False)
         self.sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
         #: The name runs and snapshots are filed under: the agent, plus SR and its mode.
