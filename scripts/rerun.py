@@ -97,12 +97,9 @@ def planned_settings(run: object) -> dict[str, object]:
     from omegaconf import OmegaConf
 
     from selfref import sweep
-    from selfref.config import hydra_context
 
     try:
-        with hydra_context():
-            cfg = sweep._Composer()(run.phase, run.overrides)  # type: ignore[attr-defined]
-            text = OmegaConf.to_yaml(cfg, resolve=True)
+        text = OmegaConf.to_yaml(sweep.run_config(run), resolve=True)  # type: ignore[arg-type]
     except Exception:  # e.g. an interpolation only a Hydra app resolves: checked afterwards
         return {}
     return flatten(yaml.safe_load(text))

@@ -316,6 +316,12 @@ class _Composer:
         return cfg
 
 
+def run_config(run: Run) -> DictConfig:
+    """The config a run's command composes (what its config.yaml will hold, unresolved)."""
+    with hydra_context():
+        return copy.deepcopy(_Composer()(run.phase, run.overrides))
+
+
 def expand(stage: Stage, overrides: Sequence[str]) -> list[list[str]]:
     """A stage's runs as Hydra's basic sweeper forms them: the experiment's
     `hydra.sweeper.params`, then the command line (a key given there replaces the experiment's
