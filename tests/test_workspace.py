@@ -15,7 +15,7 @@ import torch
 from conftest import compose_cfg
 from helpers import kill_after_checkpoint_and_resume
 
-from selfref.config import compose
+from selfref.config import changed_settings, compose
 from selfref.errors import ConfigError, NonFiniteError, WriteFailed
 from selfref.train.checkpoint import snapshot_path
 from selfref.train.workspace import Workspace
@@ -198,6 +198,44 @@ def test_resume_with_changed_settings_is_refused_naming_them(tmp_path, tiny):
     # Logging, threads and checkpoint cadence may change: it resumes and finishes.
     pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true", torch_threads="2",
              checkpoint_every_frames="500")  # fmt: skip
+    assert (ws.run_dir / "summary.json").exists()
+
+
+def test_changed_settings_compares_a_key_added_since_with_its_default():
+    """Hand-built configs: `b` and the group `g` are new since the run (`old` lacks them), `z`
+    was removed since. A new key at its default is no change; off its default it is one; a
+    removed key and the resumable `root_dir` are never reported."""
+    old = {"a": 1, "z": 5, "root_dir": "/x", "n": {"p": 1}}
+    defaults = {"a": 1, "b": 2, "g": {"u": 0, "v": 0}, "n": {"p": 1, "q": 7}, "root_dir": "."}
+    same = {"a": 1, "b": 2, "g": {"u": 0, "v": 0}, "n": {"p": 1, "q": 7}, "root_dir": "/y"}
+    assert changed_settings(old, same, defaults=defaults) == []
+    moved = {"a": 3, "b": 4, "g": {"u": 0, "v": 1}, "n": {"p": 1, "q": 8}, "root_dir": "/y"}
+    assert changed_settings(old, moved, defaults=defaults) == [
+        "a: 1 → 3",
+        "b: (not a setting then; its default 2) → 4",
+        "g.v: (not a setting then; its default 0) → 1",
+        "n.q: (not a setting then; its default 7) → 8",
+    ]
+    # Without the defaults only the shared keys can be compared (the maze's finished-run check).
+    assert changed_settings(old, moved) == ["a: 1 → 3"]
+
+
+def test_a_resume_setting_a_setting_added_since_the_run_started_is_refused(tmp_path, tiny):
+    """A checkpoint written before `replay.nstep` existed (its config lacks the key) ran the
+    default, URLB's 3: resuming it with nstep 1 is refused naming that default; resuming with
+    the default resumes and finishes."""
+    ws = pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true")
+    (ws.run_dir / "summary.json").unlink()  # as if killed after its last checkpoint
+    path = ws.run_dir / "checkpoint.pt"
+    ckpt = verified_torch_load(path, "", weights_only=False)
+    del ckpt["config"]["replay"]["nstep"]  # as if the run's selfref had no such setting
+    atomic_torch_save(ckpt, path)
+    with pytest.raises(ConfigError) as info:
+        pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true", **{"replay.nstep": "1"})
+    message = str(info.value)
+    assert "(replay.nstep: (not a setting then; its default 3) → 1)" in message, message
+    assert not (ws.run_dir / "summary.json").exists()
+    pretrain(tmp_path, tiny, frames=1000, keep_checkpoint="true")
     assert (ws.run_dir / "summary.json").exists()
 
 

@@ -22,6 +22,7 @@ from typing import Any
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
@@ -301,18 +302,44 @@ RESUMABLE_KEYS = frozenset(
 )
 
 
-def changed_settings(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+def changed_settings(
+    old: dict[str, Any],
+    new: dict[str, Any],
+    prefix: str = "",
+    defaults: dict[str, Any] | None = None,
+) -> list[str]:
     """`key: old → new` for each setting (dotted, leaves of nested groups) that differs between
     a run's saved config and the one it is resumed with, skipping `RESUMABLE_KEYS`. A key only
-    one side has came or went with a selfref version between the two: its default is what ran."""
+    `new` has was added to selfref since the run started, and the run ran the setting's default:
+    given `defaults` (`setting_defaults`), a value other than that is a change too. A key only
+    `old` has was removed since, and the code has nothing to compare it with."""
     changes = []
-    for key in sorted(set(old) & set(new)):
+    for key in sorted(set(new) if defaults is not None else set(old) & set(new)):
         name = prefix + key
         if not prefix and key in RESUMABLE_KEYS:
             continue
-        a, b = old[key], new[key]
+        default = (defaults or {}).get(key)
+        if key in old:
+            a, was = old[key], "{!r}"
+        elif defaults is not None and key in defaults:  # added since: the run ran its default
+            a, was = default, "(not a setting then; its default {!r})"
+        else:
+            continue  # no default known: nothing to compare with
+        b = new[key]
         if isinstance(a, dict) and isinstance(b, dict):
-            changes += changed_settings(a, b, name + ".")
+            below = None if defaults is None else default if isinstance(default, dict) else {}
+            changes += changed_settings(a if key in old else {}, b, name + ".", below)
         elif a != b:
-            changes.append(f"{name}: {a!r} → {b!r}")
+            changes.append(f"{name}: {was.format(a)} → {b!r}")
     return changes
+
+
+def setting_defaults(phase: str, agent: str, sr: bool) -> dict[str, Any]:
+    """Every setting's value for `phase` with `agent` and SR on or off when the command line sets
+    nothing else: what a run made before a setting existed ran (`changed_settings`)."""
+    overrides = [f"agent={agent}", f"sr={'on' if sr else 'off'}"]
+    if GlobalHydra.instance().is_initialized():  # inside `selfref pretrain`'s Hydra app
+        cfg = hydra_compose(config_name=phase, overrides=overrides)
+    else:
+        cfg = compose(phase, overrides)
+    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]

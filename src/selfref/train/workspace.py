@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs, schema
 from selfref.agents import DDPG, check_agent
-from selfref.config import changed_settings
+from selfref.config import changed_settings, setting_defaults
 from selfref.envs.wrapper import TimeStep
 from selfref.errors import (
     ConfigError,
@@ -357,7 +357,8 @@ class Workspace:
         old: dict[str, Any] = ckpt["config"]
         new: dict[str, Any] = OmegaConf.to_container(self.cfg, resolve=True)  # type: ignore[assignment]
         old.setdefault("sr", new["sr"] if not self.sr_cfg.enabled else None)  # pre-SR checkpoints
-        changed = changed_settings(old, new)
+        defaults = setting_defaults(self.phase, self.cfg.agent.name, self.sr_cfg.enabled)
+        changed = changed_settings(old, new, defaults=defaults)
         if changed:
             raise ConfigError(
                 f"run directory {self.run_dir} holds a checkpoint of a run with other settings "
