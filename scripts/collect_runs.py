@@ -8,7 +8,9 @@ Its small files (that marker, `config.yaml`, `train.csv`, `eval.csv`) are copied
 path below the destination; snapshots, checkpoints, replay, logs and videos never are. A run
 already collected is copied again only if its marker changed. `COUNT.md` in the destination
 says how many runs are finished, per stage directory, out of `--expect`, and how long each
-ran (`training_hours`).
+ran (`training_hours`): every finished run the destination holds, whether or not the runs'
+directory still has it (a new machine starts without them), each timed by the train.csv first
+collected (a run made again elsewhere, with the same marker, is not copied again).
 """
 
 from __future__ import annotations
@@ -91,12 +93,13 @@ def main(argv: list[str]) -> None:
     args = p.parse_args(argv)
     if not args.root.is_dir():
         sys.exit(f"collect_runs: error: {args.root} is not a directory")
-    runs, copied = collect(args.root, args.dest)
+    _, copied = collect(args.root, args.dest)
+    runs = [r.relative_to(args.dest) for r in finished_runs(args.dest)]  # what is committed
     stages = Counter(r.parts[0] for r in runs)
     total = f" of {args.expect}" if args.expect else ""
     lines = [f"# Finished runs: {len(runs)}{total}", ""]
     lines += [f"- `{stage}/`: {n}" for stage, n in sorted(stages.items())]
-    hours = {r: training_hours(args.root / r / "train.csv") for r in runs}
+    hours = {r: training_hours(args.dest / r / "train.csv") for r in runs}
     lines += ["", "| run | hours |", "|---|---|"]
     lines += [f"| {r} | {'' if h is None else f'{h:.2f}'} |" for r, h in hours.items()]
     known = [h for h in hours.values() if h is not None]
@@ -107,7 +110,7 @@ def main(argv: list[str]) -> None:
         "without what stops lost after a checkpoint; the grid runs two side by side).",
         "",
     ]
-    problems = {r: continuity_problem(args.root / r / "train.csv") for r in runs}
+    problems = {r: continuity_problem(args.dest / r / "train.csv") for r in runs}
     continuous = sum(why is None for why in problems.values())
     lines += [
         f"{continuous} of {len(runs)} runs' train.csv read as one continuous run (episodes 1, "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -55,6 +56,13 @@ def test_collect_runs_copies_the_small_outputs_of_finished_runs_and_counts_them(
     assert "collect_runs: 2 of 5 finished, 2 copied now" in capsys.readouterr().out
     collect.main([str(tmp_path / "root"), str(dest), "--expect", "5"])  # nothing new
     assert "2 of 5 finished, 0 copied now" in capsys.readouterr().out
+    # A new machine without the pretraining run: the committed one still counts.
+    shutil.rmtree(tmp_path / "root" / "pretrain")
+    collect.main([str(tmp_path / "root"), str(dest), "--expect", "5"])
+    assert "2 of 5 finished, 0 copied now" in capsys.readouterr().out
+    count = (dest / "COUNT.md").read_text()
+    assert count.startswith("# Finished runs: 2 of 5")
+    assert "| pretrain/quadruped/rnd/seed0 |" in count
 
 
 def test_collect_runs_refuses_a_destination_git_ignores(tmp_path):
