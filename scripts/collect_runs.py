@@ -67,12 +67,11 @@ def training_hours(train_csv: Path) -> float | None:
     return sum(int(r["episode_length"]) / float(r["fps"]) for r in rows) / 3600
 
 
-def collect(root: Path, dest: Path) -> tuple[list[Path], list[Path]]:
-    """Returns (all finished runs, the ones copied now), as paths relative to `root`."""
-    runs, copied = [], []
+def collect(root: Path, dest: Path) -> list[Path]:
+    """Returns the finished runs copied now, as paths relative to `root`."""
+    copied = []
     for run in finished_runs(root):
         rel = run.relative_to(root)
-        runs.append(rel)
         target = dest / rel
         marker = next(run / m for m in MARKERS if (run / m).exists())
         if (target / marker.name).exists() and filecmp.cmp(marker, target / marker.name, False):
@@ -82,7 +81,7 @@ def collect(root: Path, dest: Path) -> tuple[list[Path], list[Path]]:
             if (run / name).exists():
                 shutil.copy2(run / name, target / name)
         copied.append(rel)
-    return runs, copied
+    return copied
 
 
 def main(argv: list[str]) -> None:
@@ -93,7 +92,7 @@ def main(argv: list[str]) -> None:
     args = p.parse_args(argv)
     if not args.root.is_dir():
         sys.exit(f"collect_runs: error: {args.root} is not a directory")
-    _, copied = collect(args.root, args.dest)
+    copied = collect(args.root, args.dest)
     runs = [r.relative_to(args.dest) for r in finished_runs(args.dest)]  # what is committed
     stages = Counter(r.parts[0] for r in runs)
     total = f" of {args.expect}" if args.expect else ""
