@@ -1,10 +1,14 @@
-"""The repository scripts that handle committed results: scripts/collect_runs.py."""
+"""The repository scripts that handle committed results: scripts/collect_runs.py, rerun.py,
+efficiency_verdicts.py."""
 
 from __future__ import annotations
 
 import csv
+import json
+import math
 import shutil
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -207,3 +211,145 @@ def test_rerun_repeats_a_finetune_and_its_pretraining_and_finds_a_changed_cell(t
     with pytest.raises(SystemExit, match="1 run"):
         rerun([*args, *TOY_GRID])  # both finished already: compared as they are
     assert "train.csv row 1 (episode_reward): " in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ efficiency_verdicts.py
+#: URLB's expert returns on quadruped (its published table), so a score is a known fraction.
+QUADRUPED_EXPERT = {
+    "quadruped_walk": 866,
+    "quadruped_run": 888,
+    "quadruped_stand": 920,
+    "quadruped_jump": 888,
+}
+
+
+def _verdict_arm(
+    root: Path,
+    agent: str,
+    sr: bool,
+    frames: int,
+    fraction: Callable[[int], float],
+    forgetting: Callable[[int], dict[str, float]] | None = None,
+    probe_kl: float | None = None,
+) -> None:
+    """An arm's 12 finetuning results (4 tasks × seeds 0–2), each scoring `fraction(seed)` of
+    the task's expert return; with `forgetting(i)` (i = 0…11, the run's index) its measures,
+    and with `probe_kl` a train.csv of one acting episode with that KL up to the probe."""
+    i = 0
+    for task in QUADRUPED_EXPERT:
+        for seed in range(3):
+            run = root / task / f"{agent}{'_sr' if sr else ''}" / f"pt{frames}" / f"seed{seed}"
+            run.mkdir(parents=True)
+            result = {"agent": agent, "sr": sr, "sr_mode": "query" if sr else None,
+                      "task": task, "seed": seed, "pretrain_frames": frames,
+                      "score": fraction(seed) * QUADRUPED_EXPERT[task]}  # fmt: skip
+            if forgetting is not None:
+                result["forgetting"] = {**forgetting(i), "intr_return_step": 1000}
+            if probe_kl is not None:
+                (run / "config.yaml").write_text("num_seed_frames: 0\naction_repeat: 1\n")
+                (run / "train.csv").write_text(
+                    f"frame,step,episode,episode_length,forget/kl\n1000,1000,1,1000,{probe_kl}\n"
+                )
+            (run / "result.json").write_text(json.dumps(result))
+            i += 1
+
+
+def _verdict_grid(root: Path) -> None:
+    """1a: RND 0.2/0.5/0.8 of expert by seed (IQM 0.5: the middle six of the twelve), RND + SR
+    0.3/0.6/0.9 (0.6), overlapping; 1b: DDPG 0.4 and DDPG + SR 0.45 everywhere (degenerate,
+    disjoint intervals). KL: RND 100…111, SR 90…101 (mean 105.5 vs 95.5, each SE √13/√12);
+    normalised return 0.50…0.61 against 0.001 more; KL to the probe 50 against 60."""
+    _verdict_arm(
+        root,
+        "rnd",
+        False,
+        100_000,
+        lambda s: (0.2, 0.5, 0.8)[s],
+        lambda i: {"kl_mean": 100.0 + i, "intr_return_norm": 0.5 + 0.01 * i},
+        50.0,
+    )
+    _verdict_arm(
+        root,
+        "rnd",
+        True,
+        100_000,
+        lambda s: (0.3, 0.6, 0.9)[s],
+        lambda i: {"kl_mean": 90.0 + i, "intr_return_norm": 0.501 + 0.01 * i},
+        60.0,
+    )
+    _verdict_arm(root, "ddpg", False, 0, lambda s: 0.4)
+    _verdict_arm(root, "ddpg", True, 0, lambda s: 0.45)  # fmt: skip
+
+
+def test_efficiency_verdicts_apply_the_preregistered_rules(tmp_path, capsys):
+    verdicts = load_script("efficiency_verdicts")
+    _verdict_grid(tmp_path / "runs")
+    normaliser = tmp_path / "normaliser.csv"
+    rows = ["agent,sr,pretrain_frames,intr_return_norm_snapshot"]
+    rows += ["rnd,False,100000,0.6"] * 12 + ["rnd,True,100000,0.7"] * 12
+    normaliser.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "verdicts.md"
+    args = [str(tmp_path / "runs"), "--normaliser", str(normaliser), "--out", str(out)]
+    assert verdicts.main([*args, "--reps", "200"]) == 0
+    text = out.read_text()
+    assert capsys.readouterr().out == text + "\n"  # printed as written
+    claims = {line.split(" | ")[0][2:]: line.split(" | ") for line in text.splitlines()
+              if line.startswith("| 1") or line.startswith("| 2")}  # fmt: skip
+    assert claims["1a"][2].startswith("0.500 [") and claims["1a"][3].startswith("0.600 [")
+    assert claims["1a"][-1].rstrip(" |") == "inconclusive at 3 seeds"
+    assert claims["1b"][2].startswith("0.400 [0.400, 0.400] (12 runs)")
+    assert claims["1b"][-1].rstrip(" |") == "not reproduced"  # SR wholly above
+    se = math.sqrt(13) / math.sqrt(12)
+    assert claims["2a"][2].startswith(f"105.5 ± {se:.2g}")
+    assert f"= 10; 2·SE = {2 * math.sqrt(2) * se:.3g}" in claims["2a"][4]
+    assert claims["2a"][-1].rstrip(" |") == "reproduced"
+    assert claims["2a′"][-1].rstrip(" |") == "not reproduced"  # SR's KL higher, SE 0
+    assert claims["2b"][-1].rstrip(" |") == "inconclusive at 3 seeds"
+    assert claims["2b′"][-1].rstrip(" |") == "reproduced"
+    assert "The secondary 2a′ (not reproduced) differs from its primary 2a (reproduced)" in text
+    assert "The secondary 2b′ (reproduced) differs from its primary 2b (inconclusive" in text
+    assert "0.83, lies inside our interval" in text  # 0.3…0.9 of expert
+    # The per-task table: KL summed and per action dimension (÷ 12), next to the paper's.
+    walk = next(line for line in text.splitlines() if line.startswith("| quadruped_walk"))
+    assert "| 101.0 (8.4) / 0.51 [3] | 18.9 / 0.46 | 91.0 (7.6) / 0.51 [3] | 16.9 / 0.59 |" in walk
+
+
+def test_efficiency_verdicts_leave_a_claim_pending_until_both_arms_have_12_runs(tmp_path):
+    verdicts = load_script("efficiency_verdicts")
+    _verdict_grid(tmp_path / "runs")
+    shutil.rmtree(tmp_path / "runs" / "quadruped_jump" / "rnd_sr" / "pt100000" / "seed2")
+    out = tmp_path / "verdicts.md"
+    assert verdicts.main([str(tmp_path / "runs"), "--out", str(out), "--reps", "50"]) == 0
+    text = out.read_text()
+    # Seed 2 lacks a task, so the aggregate keeps seeds 0 and 1 (8 runs), as the report does.
+    assert "pending (RND 12, RND + SR 8 of 12 runs)" in text.split("| 1a |")[1].split("\n")[0]
+    assert "pending (RND 12, RND + SR 11 of 12 runs)" in text.split("| 2a |")[1].split("\n")[0]
+    assert "| 1b |" in text and "not reproduced" in text.split("| 1b |")[1].split("\n")[0]
+    assert "2b′" not in text.split("Policy change per task")[0]  # no normaliser given
+
+
+def test_efficiency_verdict_rules_at_their_boundaries():
+    verdicts = load_script("efficiency_verdicts")
+    iv, ms = verdicts.Interval, verdicts.MeanSE
+    rnd = iv(0.5, 0.4, 0.6, 12)
+    assert verdicts.verdict_1a(rnd, iv(0.7, 0.6, 0.8, 12)) == verdicts.INCONCLUSIVE  # touching
+    assert verdicts.verdict_1a(rnd, iv(0.7, 0.61, 0.8, 12)) == verdicts.REPRODUCED
+    assert verdicts.verdict_1a(rnd, iv(0.5, 0.45, 0.55, 12)) == verdicts.NOT_REPRODUCED  # equal
+    assert verdicts.verdict_1b(rnd, iv(0.7, 0.6, 0.8, 12)) == verdicts.REPRODUCED  # touching
+    assert verdicts.verdict_1b(rnd, iv(0.7, 0.61, 0.8, 12)) == verdicts.NOT_REPRODUCED
+    assert verdicts.verdict_1b(rnd, iv(0.1, 0.0, 0.2, 12)) == verdicts.REPRODUCED  # lower
+    a, b = ms(0.0, 3.0, 12), ms(0.0, 4.0, 12)  # 2·√(9 + 16) = 10
+    assert verdicts.verdict_difference(10.0, a, b) == (10.0, verdicts.INCONCLUSIVE)
+    assert verdicts.verdict_difference(10.01, a, b) == (10.0, verdicts.REPRODUCED)
+    assert verdicts.verdict_difference(-10.01, a, b) == (10.0, verdicts.NOT_REPRODUCED)
+
+
+def test_efficiency_verdicts_refuse_a_missing_input_in_one_line(tmp_path, capsys):
+    verdicts = load_script("efficiency_verdicts")
+    assert verdicts.main([str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "nowhere" in err and "does not exist" in err and "\n" not in err
+    _verdict_grid(tmp_path / "runs")
+    assert verdicts.main([str(tmp_path / "runs"), "--normaliser", str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--normaliser" in err and "x.csv" in err and "\n" not in err
