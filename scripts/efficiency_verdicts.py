@@ -19,7 +19,10 @@ an arm (4 tasks × 3 seeds), mean ± standard error, as the report's `all (4 tas
       against 2·√(SE₁² + SE₂²): beyond it reproduced, within it inconclusive, beyond it the other
       way not reproduced.
 
-An arm with fewer than its 12 runs gets the numbers and "pending": no verdict on part of a grid.
+An arm without all of its 12 runs (every task at seeds 0, 1 and 2; the IQM counts only seeds
+that have every task, as the report does) gets the numbers and "pending": no verdict on part of
+a grid. Runs of other settings (an SR mode, k, D or network-size ablation, another budget) are
+left out as the report keeps them apart.
 Beside the verdicts: whether the paper's IQM (0.83) lies in our RND + SR interval, and the
 per-task policy-change table next to the paper's, our KL both as the sum over the 12 action
 dimensions and per dimension, since the paper does not say which it gives.
@@ -39,6 +42,7 @@ import numpy as np
 
 from selfref.errors import ConfigError
 from selfref.report import METRICS, Group, Report, build_report
+from selfref.report.model import DEFAULT_REPS, variant_of
 
 RUNS_PER_ARM = 12  # 4 tasks × 3 seeds
 ACTION_DIM = 12  # quadruped
@@ -69,12 +73,21 @@ PAPER_TABLE = {
 REPRODUCED, INCONCLUSIVE, NOT_REPRODUCED = "reproduced", "inconclusive at 3 seeds", "not reproduced"
 
 
+Cover = frozenset[tuple[str, int]]  # the (task, seed) runs a figure is made of
+#: What each arm must have before it gets a verdict: every task with seeds 0, 1, 2.
+FULL: Cover = frozenset((task, seed) for task in TASKS for seed in range(3))
+
+
 @dataclass(frozen=True)
 class Interval:
     estimate: float
     low: float
     high: float
-    runs: int
+    cover: Cover
+
+    @property
+    def runs(self) -> int:
+        return len(self.cover)
 
     def __str__(self) -> str:
         return f"{self.estimate:.3f} [{self.low:.3f}, {self.high:.3f}] ({_runs(self.runs)})"
@@ -84,7 +97,11 @@ class Interval:
 class MeanSE:
     mean: float
     se: float
-    runs: int
+    cover: Cover
+
+    @property
+    def runs(self) -> int:
+        return len(self.cover)
 
     def __str__(self) -> str:
         return f"{self.mean:.4g} ± {self.se:.2g} ({_runs(self.runs)})"
@@ -94,12 +111,14 @@ def _runs(n: int) -> str:
     return f"{n} run" if n == 1 else f"{n} runs"
 
 
-def mean_se(values: list[float]) -> MeanSE | None:
-    """Mean ± standard error (ddof 1) over runs, as the report's policy-change table."""
+def mean_se(values: dict[tuple[str, int], float]) -> MeanSE | None:
+    """Mean ± standard error (ddof 1) over runs (task, seed) → value, as the report's
+    policy-change table."""
     if not values:
         return None
-    se = float(np.std(values, ddof=1)) / math.sqrt(len(values)) if len(values) > 1 else math.nan
-    return MeanSE(float(np.mean(values)), se, len(values))
+    v = list(values.values())
+    se = float(np.std(v, ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else math.nan
+    return MeanSE(float(np.mean(v)), se, frozenset(values))
 
 
 def verdict_1a(rnd: Interval, sr: Interval) -> str:
@@ -124,6 +143,7 @@ def verdict_difference(claimed: float, first: MeanSE, second: MeanSE) -> tuple[f
 
 
 def _is_arm(group: Group, arm: str) -> bool:
+    """The arm's default settings only: no SR-mode, k/D/window or network-size ablation."""
     agent, sr, frames = ARMS[arm]
     default_mode = group.sr_mode in (None, "query")
     return (group.agent, group.sr, group.pretrain_frames) == (agent, sr, frames) and (
@@ -136,49 +156,59 @@ def iqm(report: Report, arm: str) -> Interval | None:
     i = METRICS.index("IQM")
     for a in report.aggregates:
         if a.scope == "quadruped" and _is_arm(a.group, arm):
-            runs = len(a.tasks) * len(a.seeds)
+            cover = frozenset((t, s) for t in a.tasks for s in a.seeds)
             return Interval(
-                float(a.point[i]), float(a.interval[0, i]), float(a.interval[1, i]), runs
+                float(a.point[i]), float(a.interval[0, i]), float(a.interval[1, i]), cover
             )
     return None
 
 
 def forgetting(report: Report, arm: str, key: str, task: str | None = None) -> MeanSE | None:
     """A policy-change measure of the arm's `forgetting=true` runs, pooled (or one task's)."""
-    values = [
-        float(r.forgetting[key])
-        for r in report.results
+    values = {
+        (r.task, r.seed): float(r.forgetting[key])
+        for r in report.results  # one per (setting, task, seed): the report leaves out repeats
         if _is_arm(r.group, arm)
         and r.forgetting is not None
         and isinstance(r.forgetting.get(key), int | float)
         and (task is None or r.task == task)
-    ]
+    }
     return mean_se(values)
 
 
 def snapshot_normalised(path: Path, arm: str) -> MeanSE | None:
     """2b′: the arm's 10k intrinsic return over the snapshot normaliser, pooled, from
-    scripts/snapshot_normaliser.py's CSV."""
-    agent, sr, frames = ARMS[arm]
-    values = []
+    scripts/snapshot_normaliser.py's CSV (finished runs of the arm's default settings, told
+    apart from ablations as the report does). ValueError on two rows for one run."""
+    values: dict[tuple[str, int], float] = {}
     with path.open(newline="") as f:
         for row in csv.DictReader(f):
-            same = (row["agent"], row["sr"] == "True", int(row["pretrain_frames"])) == (
-                agent,
-                sr,
-                frames,
-            )
-            if same and row.get("intr_return_norm_snapshot"):
-                values.append(float(row["intr_return_norm_snapshot"]))
+            if not row.get("intr_return_norm_snapshot"):
+                continue  # unfinished
+            data = {
+                "agent": row["agent"],
+                "run_name": row.get("run_name") or None,
+                "sr_mode": row.get("sr_mode") or None,
+                "hidden_dim": int(row["hidden_dim"]) if row.get("hidden_dim") else None,
+            }
+            sr = row["sr"] == "True"
+            mode = (data["sr_mode"] or "query") if sr else None
+            group = Group(row["agent"], sr, mode, int(row["pretrain_frames"]), variant_of(data))
+            if not _is_arm(group, arm):
+                continue
+            key = (row["task"], int(row["seed"]))
+            if key in values:
+                raise ValueError(f"{path}: two rows for {arm} on {key[0]} seed {key[1]}")
+            values[key] = float(row["intr_return_norm_snapshot"])
     return mean_se(values)
 
 
 def _pending(arms: tuple[str, str], *parts: Interval | MeanSE | None) -> str | None:
-    """Why no verdict is given yet, or None when both arms have all their runs."""
-    runs = [p.runs if p is not None else 0 for p in parts]
-    if all(n >= RUNS_PER_ARM for n in runs):
+    """Why no verdict is given yet, or None when both arms have every task at seeds 0–2."""
+    covers = [p.cover if p is not None else frozenset() for p in parts]
+    if all(c >= FULL for c in covers):
         return None
-    have = ", ".join(f"{arm} {n}" for arm, n in zip(arms, runs, strict=True))
+    have = ", ".join(f"{arm} {len(FULL & c)}" for arm, c in zip(arms, covers, strict=True))
     return f"pending ({have} of {RUNS_PER_ARM} runs)"
 
 
@@ -207,14 +237,15 @@ def claim_rows(report: Report, normaliser: Path | None) -> tuple[list[list[str]]
         if pending or a is None or b is None:
             add(claim, measure, a, b, "–", pending or "pending")
             continue
-        disjoint = b.low > a.high or a.low > b.high
-        test = f"{arm} {'higher' if b.estimate > a.estimate else 'not higher'}; intervals "
-        test += "disjoint" if disjoint else "overlap"
+        test = f"{arm}'s IQM {'higher' if b.estimate > a.estimate else 'not higher'}; "
+        test += f"its interval {'wholly above' if b.low > a.high else 'not wholly above'}"
+        if claim == "1b":
+            test += " (a weak rule at 12 runs: the intervals are wide)"
         add(claim, measure, a, b, test, check(a, b))
 
     measures = [
         ("2a", "mean KL from the pretrained policy over finetuning", "kl_mean", -1.0),
-        ("2a′", "mean KL over the first 10k finetuning steps", "kl_mean_to_probe", -1.0),
+        ("2a′", "mean KL up to the probe step (10k)", "kl_mean_to_probe", -1.0),
         ("2b", "intrinsic return at 10k over the pretraining mean", "intr_return_norm", 1.0),
     ]
     for claim, measure, key, sign in measures:
@@ -250,13 +281,15 @@ def per_task_rows(report: Report) -> list[list[str]]:
     """Ours next to the paper's table, per task: KL (sum; ÷ 12) and normalised return."""
     rows = []
     for task in (*TASKS, None):
-        row = [task or "all (4 tasks)"]
+        row = [task or "all"]
         for arm in ("RND", "RND + SR"):
             kl = forgetting(report, arm, "kl_mean", task)
             norm = forgetting(report, arm, "intr_return_norm", task)
-            ours = "–" if kl is None or norm is None else (
-                f"{kl.mean:.1f} ({kl.mean / ACTION_DIM:.1f}) / {norm.mean:.2f} [{kl.runs}]"
-            )  # fmt: skip
+            kl_text = (
+                "–" if kl is None else f"{kl.mean:.1f} ({kl.mean / ACTION_DIM:.1f}) [{kl.runs}]"
+            )
+            norm_text = "–" if norm is None else f"{norm.mean:.2f} [{norm.runs}]"
+            ours = f"{kl_text} / {norm_text}"
             paper = PAPER_TABLE[arm].get(task) if task else None
             row += [ours, "–" if paper is None else f"{paper[0]} / {paper[1]}"]
         rows.append(row)
@@ -292,13 +325,15 @@ def render(report: Report, normaliser: Path | None) -> str:
         inside = sr.low <= PAPER_IQM_SR_100K <= sr.high
         out.append(
             f"- The paper's IQM for RND + SR at 100k, {PAPER_IQM_SR_100K}, lies "
-            f"{'inside' if inside else 'outside'} our interval [{sr.low:.3f}, {sr.high:.3f}]."
+            f"{'inside' if inside else 'outside'} our interval, {sr}"
+            + ("." if sr.cover >= FULL else " — pending, not all of the arm's runs yet.")
         )
     out += [
         "",
         "Policy change per task, ours next to the paper's: mean KL over finetuning as a sum over "
-        f"the {ACTION_DIM} action dimensions (÷ {ACTION_DIM} in brackets) / normalised intrinsic "
-        "return at 10k [runs].",
+        f"the {ACTION_DIM} action dimensions (÷ {ACTION_DIM} in parentheses) / normalised "
+        "intrinsic return at 10k, each with its number of runs in brackets; `all`: every run "
+        "pooled.",
         "",
         *_table(
             ["task", "RND", "RND (paper)", "RND + SR", "RND + SR (paper)"], per_task_rows(report)
@@ -318,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         "--normaliser", type=Path, help="scripts/snapshot_normaliser.py's CSV (2b′)"
     )
     parser.add_argument("--out", type=Path, help="also write the verdicts here (markdown)")
-    parser.add_argument("--reps", type=int, default=2000)
+    parser.add_argument("--reps", type=int, default=DEFAULT_REPS)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.normaliser is not None and not args.normaliser.is_file():
@@ -327,10 +362,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         report = build_report([args.runs], args.reps, args.seed)
-    except ConfigError as exc:
+        text = render(report, args.normaliser)
+    except (ConfigError, ValueError) as exc:
         print(f"efficiency_verdicts: {exc}", file=sys.stderr)
         return 2
-    text = render(report, args.normaliser)
     print(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -39,6 +39,9 @@ FIELDS = [
     "task",
     "seed",
     "pretrain_frames",
+    "sr_mode",
+    "run_name",
+    "hidden_dim",
     "episodes",
     "snapshot_intr_return",
     "snapshot_intr_return_se",
@@ -93,7 +96,10 @@ def row(run_dir: Path, episodes: int) -> dict[str, object] | None:
     }
     result = run_dir / "result.json"
     if result.is_file():
-        forgetting = json.loads(result.read_text()).get("forgetting") or {}
+        data = json.loads(result.read_text())
+        # What tells the report's variants apart (SR mode, the run name's SR settings, size).
+        out.update({k: data.get(k) for k in ("sr_mode", "run_name", "hidden_dim")})
+        forgetting = data.get("forgetting") or {}
         value = forgetting.get("intr_return")
         out["pretrain_intr_return"] = forgetting.get("pretrain_intr_return")
         out["intr_return"] = value

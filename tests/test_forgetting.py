@@ -169,6 +169,8 @@ def test_the_snapshot_normaliser_scores_the_pretrained_policy_by_the_snapshots_m
     mean = sum(returns) / 2
     assert row["snapshot_intr_return"] == pytest.approx(mean, rel=1e-5)
     assert row["intr_return"] == result["forgetting"]["intr_return"]
+    # What keeps an ablation's runs apart from the default arm's (efficiency_verdicts.py).
+    assert (row["sr_mode"], row["run_name"], row["hidden_dim"]) == (None, "rnd", 32)
     assert row["intr_return_norm_snapshot"] == pytest.approx(row["intr_return"] / mean, rel=1e-5)
     steps.clear()
     assert script.row(run, episodes=2)["snapshot_intr_return"] == row["snapshot_intr_return"]

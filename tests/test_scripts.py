@@ -231,17 +231,23 @@ def _verdict_arm(
     fraction: Callable[[int], float],
     forgetting: Callable[[int], dict[str, float]] | None = None,
     probe_kl: float | None = None,
+    run_name: str | None = None,
+    seeds: range = range(3),
+    tasks: tuple[str, ...] = tuple(QUADRUPED_EXPERT),
+    hidden_dim: int = 256,
 ) -> None:
-    """An arm's 12 finetuning results (4 tasks × seeds 0–2), each scoring `fraction(seed)` of
-    the task's expert return; with `forgetting(i)` (i = 0…11, the run's index) its measures,
+    """An arm's finetuning results (each task × seed), each scoring `fraction(seed)` of the
+    task's expert return; with `forgetting(i)` (i = 0, 1, …, the run's index) its measures,
     and with `probe_kl` a train.csv of one acting episode with that KL up to the probe."""
+    name = run_name or agent + ("_sr" if sr else "")
     i = 0
-    for task in QUADRUPED_EXPERT:
-        for seed in range(3):
-            run = root / task / f"{agent}{'_sr' if sr else ''}" / f"pt{frames}" / f"seed{seed}"
+    for task in tasks:
+        for seed in seeds:
+            run = root / task / f"{name}-h{hidden_dim}" / f"pt{frames}" / f"seed{seed}"
             run.mkdir(parents=True)
-            result = {"agent": agent, "sr": sr, "sr_mode": "query" if sr else None,
-                      "task": task, "seed": seed, "pretrain_frames": frames,
+            result = {"agent": agent, "run_name": name, "hidden_dim": hidden_dim, "sr": sr,
+                      "sr_mode": "query" if sr else None, "task": task, "seed": seed,
+                      "pretrain_frames": frames,
                       "score": fraction(seed) * QUADRUPED_EXPERT[task]}  # fmt: skip
             if forgetting is not None:
                 result["forgetting"] = {**forgetting(i), "intr_return_step": 1000}
@@ -258,7 +264,9 @@ def _verdict_grid(root: Path) -> None:
     """1a: RND 0.2/0.5/0.8 of expert by seed (IQM 0.5: the middle six of the twelve), RND + SR
     0.3/0.6/0.9 (0.6), overlapping; 1b: DDPG 0.4 and DDPG + SR 0.45 everywhere (degenerate,
     disjoint intervals). KL: RND 100…111, SR 90…101 (mean 105.5 vs 95.5, each SE √13/√12);
-    normalised return 0.50…0.61 against 0.001 more; KL to the probe 50 against 60."""
+    normalised return 0.50…0.61 against 0.001 more; KL to the probe 50 against 60. Beside
+    them, runs that belong to no arm: an SR ablation (k 5), a 50k-frame budget, hidden 1024."""
+    rnd = {"kl_mean": 100.0, "intr_return_norm": 0.5}
     _verdict_arm(
         root,
         "rnd",
@@ -278,73 +286,141 @@ def _verdict_grid(root: Path) -> None:
         60.0,
     )
     _verdict_arm(root, "ddpg", False, 0, lambda s: 0.4)
-    _verdict_arm(root, "ddpg", True, 0, lambda s: 0.45)  # fmt: skip
+    _verdict_arm(root, "ddpg", True, 0, lambda s: 0.45)
+    _verdict_arm(root, "rnd", True, 100_000, lambda s: 0.01, lambda i: rnd, 1e4, "rnd_sr-k5")
+    _verdict_arm(root, "rnd", True, 50_000, lambda s: 0.01, lambda i: rnd, 1e4)
+    _verdict_arm(root, "rnd", False, 100_000, lambda s: 0.01, lambda i: rnd, 1e4, hidden_dim=1024)
+    _verdict_arm(root, "ddpg", True, 0, lambda s: 0.01, run_name="ddpg_sr-D10")  # fmt: skip
+
+
+def _normaliser_csv(path: Path, extra: list[str] = ()) -> Path:
+    """snapshot_normaliser.py's CSV: RND 0.6 and RND + SR 0.7 on every run, an ablation's rows
+    (which must be left out) and `extra` rows."""
+    rows = ["agent,sr,task,seed,pretrain_frames,sr_mode,run_name,hidden_dim,"
+            "intr_return_norm_snapshot"]  # fmt: skip
+    for task in QUADRUPED_EXPERT:
+        for seed in range(3):
+            rows.append(f"rnd,False,{task},{seed},100000,,rnd,256,0.6")
+            rows.append(f"rnd,True,{task},{seed},100000,query,rnd_sr,256,0.7")
+            rows.append(f"rnd,True,{task},{seed},100000,query,rnd_sr-k5,256,9.0")
+            rows.append(f"rnd,True,{task},{seed},100000,query,rnd_sr,256,")  # unfinished: skipped
+    path.write_text("\n".join([*rows, *extra]) + "\n")
+    return path
+
+
+def _claims(text: str) -> dict[str, list[str]]:
+    """The claims table's cells by claim."""
+    rows = [line.strip("| ").split(" | ") for line in text.splitlines() if line.startswith("| ")]
+    return {r[0]: r for r in rows if r[0][:1] in "12"}
 
 
 def test_efficiency_verdicts_apply_the_preregistered_rules(tmp_path, capsys):
     verdicts = load_script("efficiency_verdicts")
     _verdict_grid(tmp_path / "runs")
-    normaliser = tmp_path / "normaliser.csv"
-    rows = ["agent,sr,pretrain_frames,intr_return_norm_snapshot"]
-    rows += ["rnd,False,100000,0.6"] * 12 + ["rnd,True,100000,0.7"] * 12
-    normaliser.write_text("\n".join(rows) + "\n")
+    normaliser = _normaliser_csv(tmp_path / "normaliser.csv")
     out = tmp_path / "verdicts.md"
     args = [str(tmp_path / "runs"), "--normaliser", str(normaliser), "--out", str(out)]
     assert verdicts.main([*args, "--reps", "200"]) == 0
     text = out.read_text()
     assert capsys.readouterr().out == text + "\n"  # printed as written
-    claims = {line.split(" | ")[0][2:]: line.split(" | ") for line in text.splitlines()
-              if line.startswith("| 1") or line.startswith("| 2")}  # fmt: skip
+    claims = _claims(text)
     assert claims["1a"][2].startswith("0.500 [") and claims["1a"][3].startswith("0.600 [")
-    assert claims["1a"][-1].rstrip(" |") == "inconclusive at 3 seeds"
-    assert claims["1b"][2].startswith("0.400 [0.400, 0.400] (12 runs)")
-    assert claims["1b"][-1].rstrip(" |") == "not reproduced"  # SR wholly above
+    assert claims["1a"][2].endswith("(12 runs)") and claims["1a"][3].endswith("(12 runs)")
+    assert claims["1a"][5] == "inconclusive at 3 seeds"
+    assert claims["1b"][2] == "0.400 [0.400, 0.400] (12 runs)"
+    assert claims["1b"][3] == "0.450 [0.450, 0.450] (12 runs)"
+    assert claims["1b"][5] == "not reproduced"  # SR wholly above
+    assert "weak rule" in claims["1b"][4]
     se = math.sqrt(13) / math.sqrt(12)
-    assert claims["2a"][2].startswith(f"105.5 ± {se:.2g}")
-    assert f"= 10; 2·SE = {2 * math.sqrt(2) * se:.3g}" in claims["2a"][4]
-    assert claims["2a"][-1].rstrip(" |") == "reproduced"
-    assert claims["2a′"][-1].rstrip(" |") == "not reproduced"  # SR's KL higher, SE 0
-    assert claims["2b"][-1].rstrip(" |") == "inconclusive at 3 seeds"
-    assert claims["2b′"][-1].rstrip(" |") == "reproduced"
+    assert claims["2a"][2] == f"105.5 ± {se:.2g} (12 runs)"
+    assert claims["2a"][3] == f"95.5 ± {se:.2g} (12 runs)"
+    assert claims["2a"][4] == f"RND − RND + SR = 10; 2·SE = {2 * math.sqrt(2) * se:.3g}"
+    assert claims["2a"][5] == "reproduced"
+    assert claims["2a′"][2:4] == ["50 ± 0 (12 runs)", "60 ± 0 (12 runs)"]
+    assert claims["2a′"][5] == "not reproduced"  # SR's KL higher, SE 0
+    assert claims["2b"][4].startswith("RND + SR − RND = 0.001;")
+    assert claims["2b"][5] == "inconclusive at 3 seeds"
+    assert claims["2b′"][2].startswith("0.6 ± ") and claims["2b′"][3].startswith("0.7 ± ")
+    assert claims["2b′"][2].endswith("(12 runs)") and claims["2b′"][3].endswith("(12 runs)")
+    assert claims["2b′"][5] == "reproduced"
     assert "The secondary 2a′ (not reproduced) differs from its primary 2a (reproduced)" in text
     assert "The secondary 2b′ (reproduced) differs from its primary 2b (inconclusive" in text
-    assert "0.83, lies inside our interval" in text  # 0.3…0.9 of expert
+    assert "0.83, lies inside our interval, 0.600 [" in text  # 0.3…0.9 of expert, all 12 runs
     # The per-task table: KL summed and per action dimension (÷ 12), next to the paper's.
     walk = next(line for line in text.splitlines() if line.startswith("| quadruped_walk"))
-    assert "| 101.0 (8.4) / 0.51 [3] | 18.9 / 0.46 | 91.0 (7.6) / 0.51 [3] | 16.9 / 0.59 |" in walk
+    assert walk == (
+        "| quadruped_walk | 101.0 (8.4) [3] / 0.51 [3] | 18.9 / 0.46 "
+        "| 91.0 (7.6) [3] / 0.51 [3] | 16.9 / 0.59 |"
+    )
 
 
-def test_efficiency_verdicts_leave_a_claim_pending_until_both_arms_have_12_runs(tmp_path):
+def test_efficiency_verdicts_leave_a_claim_pending_until_both_arms_have_every_run(tmp_path):
     verdicts = load_script("efficiency_verdicts")
-    _verdict_grid(tmp_path / "runs")
-    shutil.rmtree(tmp_path / "runs" / "quadruped_jump" / "rnd_sr" / "pt100000" / "seed2")
+    runs = tmp_path / "runs"
+    _verdict_grid(runs)
+    shutil.rmtree(runs / "quadruped_jump" / "rnd_sr-h256" / "pt100000" / "seed2")
+    # DDPG + SR: 12 runs, but 3 tasks × 4 seeds (quadruped_jump missing).
+    shutil.rmtree(runs / "quadruped_jump" / "ddpg_sr-h256")
+    _verdict_arm(runs, "ddpg", True, 0, lambda s: 0.45, seeds=range(3, 4),
+                 tasks=("quadruped_walk", "quadruped_run", "quadruped_stand"))  # fmt: skip
     out = tmp_path / "verdicts.md"
-    assert verdicts.main([str(tmp_path / "runs"), "--out", str(out), "--reps", "50"]) == 0
+    normaliser = _normaliser_csv(tmp_path / "n.csv")
+    args = [str(runs), "--normaliser", str(normaliser), "--out", str(out), "--reps", "50"]
+    assert verdicts.main(args) == 0
     text = out.read_text()
+    claims = _claims(text)
     # Seed 2 lacks a task, so the aggregate keeps seeds 0 and 1 (8 runs), as the report does.
-    assert "pending (RND 12, RND + SR 8 of 12 runs)" in text.split("| 1a |")[1].split("\n")[0]
-    assert "pending (RND 12, RND + SR 11 of 12 runs)" in text.split("| 2a |")[1].split("\n")[0]
-    assert "| 1b |" in text and "not reproduced" in text.split("| 1b |")[1].split("\n")[0]
+    assert claims["1a"][5] == "pending (RND 12, RND + SR 8 of 12 runs)"
+    assert claims["1b"][5] == "pending (DDPG 12, DDPG + SR 9 of 12 runs)"
+    assert claims["2a"][5] == "pending (RND 12, RND + SR 11 of 12 runs)"
+    assert claims["2b′"][5] == "reproduced"  # the CSV still has all 12 of each
+    assert "differs from its primary" not in text  # one of each pair pending
+    assert "lies outside our interval, 0.450 [" in text  # seeds 0, 1: 0.3 and 0.6
+    assert "pending, not all of the arm's runs yet" in text
+    for task in QUADRUPED_EXPERT:  # an arm with no runs at all
+        shutil.rmtree(runs / task / "ddpg-h256")
+    assert verdicts.main([str(runs), "--reps", "50", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert _claims(text)["1b"][5] == "pending (DDPG 0, DDPG + SR 9 of 12 runs)"
     assert "2b′" not in text.split("Policy change per task")[0]  # no normaliser given
 
 
 def test_efficiency_verdict_rules_at_their_boundaries():
     verdicts = load_script("efficiency_verdicts")
-    iv, ms = verdicts.Interval, verdicts.MeanSE
-    rnd = iv(0.5, 0.4, 0.6, 12)
-    assert verdicts.verdict_1a(rnd, iv(0.7, 0.6, 0.8, 12)) == verdicts.INCONCLUSIVE  # touching
-    assert verdicts.verdict_1a(rnd, iv(0.7, 0.61, 0.8, 12)) == verdicts.REPRODUCED
-    assert verdicts.verdict_1a(rnd, iv(0.5, 0.45, 0.55, 12)) == verdicts.NOT_REPRODUCED  # equal
-    assert verdicts.verdict_1b(rnd, iv(0.7, 0.6, 0.8, 12)) == verdicts.REPRODUCED  # touching
-    assert verdicts.verdict_1b(rnd, iv(0.7, 0.61, 0.8, 12)) == verdicts.NOT_REPRODUCED
-    assert verdicts.verdict_1b(rnd, iv(0.1, 0.0, 0.2, 12)) == verdicts.REPRODUCED  # lower
-    a, b = ms(0.0, 3.0, 12), ms(0.0, 4.0, 12)  # 2·√(9 + 16) = 10
+    iv, ms, full = verdicts.Interval, verdicts.MeanSE, verdicts.FULL
+    rnd = iv(0.5, 0.4, 0.6, full)
+    assert verdicts.verdict_1a(rnd, iv(0.7, 0.6, 0.8, full)) == verdicts.INCONCLUSIVE  # touching
+    assert verdicts.verdict_1a(rnd, iv(0.7, 0.61, 0.8, full)) == verdicts.REPRODUCED
+    assert verdicts.verdict_1a(rnd, iv(0.5, 0.45, 0.55, full)) == verdicts.NOT_REPRODUCED  # equal
+    assert verdicts.verdict_1a(rnd, iv(0.1, 0.0, 0.2, full)) == verdicts.NOT_REPRODUCED  # lower
+    assert verdicts.verdict_1b(rnd, iv(0.7, 0.6, 0.8, full)) == verdicts.REPRODUCED  # touching
+    assert verdicts.verdict_1b(rnd, iv(0.7, 0.61, 0.8, full)) == verdicts.NOT_REPRODUCED
+    assert verdicts.verdict_1b(rnd, iv(0.1, 0.0, 0.2, full)) == verdicts.REPRODUCED  # lower
+    a, b = ms(0.0, 3.0, full), ms(0.0, 4.0, full)  # 2·√(9 + 16) = 10
     assert verdicts.verdict_difference(10.0, a, b) == (10.0, verdicts.INCONCLUSIVE)
+    assert verdicts.verdict_difference(-10.0, a, b) == (10.0, verdicts.INCONCLUSIVE)
     assert verdicts.verdict_difference(10.01, a, b) == (10.0, verdicts.REPRODUCED)
     assert verdicts.verdict_difference(-10.01, a, b) == (10.0, verdicts.NOT_REPRODUCED)
 
 
-def test_efficiency_verdicts_refuse_a_missing_input_in_one_line(tmp_path, capsys):
+def test_efficiency_verdicts_take_the_reports_own_intervals(tmp_path):
+    """The IQM and its interval are the ones `selfref report` writes to aggregates.csv."""
+    from selfref.report import build_report, write_report
+
+    verdicts = load_script("efficiency_verdicts")
+    _verdict_grid(tmp_path / "runs")
+    write_report(build_report([tmp_path / "runs"], reps=100), tmp_path / "report")
+    with (tmp_path / "report" / "aggregates.csv").open(newline="") as f:
+        row = next(r for r in csv.DictReader(f) if r["scope"] == "quadruped"
+                   and r["agent"] == "rnd" and r["sr"] == "True" and r["metric"] == "IQM"
+                   and r["pretrain_frames"] == "100000" and "k5" not in r["method"])  # fmt: skip
+    got = verdicts.iqm(build_report([tmp_path / "runs"], reps=100), "RND + SR")
+    assert (got.estimate, got.low, got.high) == pytest.approx(
+        (float(row["estimate"]), float(row["ci_low"]), float(row["ci_high"])), abs=1e-12
+    )
+
+
+def test_efficiency_verdicts_refuse_bad_input_in_one_line(tmp_path, capsys):
     verdicts = load_script("efficiency_verdicts")
     assert verdicts.main([str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip()
@@ -353,3 +429,9 @@ def test_efficiency_verdicts_refuse_a_missing_input_in_one_line(tmp_path, capsys
     assert verdicts.main([str(tmp_path / "runs"), "--normaliser", str(tmp_path / "x.csv")]) == 2
     err = capsys.readouterr().err.strip()
     assert "--normaliser" in err and "x.csv" in err and "\n" not in err
+    twice = _normaliser_csv(
+        tmp_path / "n.csv", ["rnd,True,quadruped_run,1,100000,query,rnd_sr,256,0.1"]
+    )
+    assert verdicts.main([str(tmp_path / "runs"), "--normaliser", str(twice)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "two rows for RND + SR on quadruped_run seed 1" in err and "\n" not in err
