@@ -91,18 +91,15 @@ def act_plain_ms(domain: str, repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def update_overhead(domain: str, repeats: int) -> dict[str, float]:
-    """Median update time, SR off vs on, on the same kind of batch, interleaved."""
+def sr_update_setup(domain: str) -> tuple[Any, ReplayBuffer]:
+    """An RND + SR agent whose memory holds a 100k window of states, and a replay of 50
+    episodes whose steps carry retrieved key ids: what an SR update at the paper's window reads."""
     obs_dim, act_dim, device = OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu")
     rng = np.random.default_rng(0)
     cfg = SRConfig(enabled=True, window=100_000)
-    agents = {
-        "off": make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0),
-        "on": make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg, 200_000),
-    }
-    sr = agents["on"].sr
-    assert sr is not None
-    fill_memory(sr, 100_000, obs_dim, rng)
+    agent = make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0, cfg, 200_000)
+    assert agent.extra is not None
+    fill_memory(agent.extra, 100_000, obs_dim, rng)
     replay = ReplayBuffer(
         obs_dim, act_dim, 60_000, extra_specs={"sr_keys": ((cfg.k,), np.int32)}, seed=0
     )
@@ -117,6 +114,14 @@ def update_overhead(domain: str, repeats: int) -> dict[str, float]:
                 sr_keys=ids,
             )
         replay.end_episode(rng.standard_normal(obs_dim, np.float32), sr_keys=ids)
+    return agent, replay
+
+
+def update_overhead(domain: str, repeats: int) -> dict[str, float]:
+    """Median update time, SR off vs on, on the same kind of batch, interleaved."""
+    obs_dim, act_dim, device = OBS_DIM[domain], ACTION_DIM[domain], torch.device("cpu")
+    on, replay = sr_update_setup(domain)
+    agents = {"off": make_agent("rnd", obs_dim, act_dim, device, DDPG, {}, 0), "on": on}
     times: dict[str, list[float]] = {"off": [], "on": [], "on_gather": []}
     for i in range(repeats + 3):
         for name, agent in agents.items():

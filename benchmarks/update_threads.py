@@ -1,7 +1,7 @@
 """Where each core's time goes in an RND update: matmul, elementwise kernels, waiting, framework.
 
     python benchmarks/update_threads.py                      # walker and quadruped, ~1 min
-    python benchmarks/update_threads.py --domains walker --seconds 20
+    python benchmarks/update_threads.py --sr --out benchmarks/results/update_threads_sr.json
 
 update_phases.py compares an update's time with its matmul floor; this says what fills the rest,
 per thread. It runs real updates (hidden 256, batch 512, as update_phases.py) and samples itself
@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 import torch
-from sr_overhead import ACTION_DIM, DDPG, OBS_DIM
+from sr_overhead import ACTION_DIM, DDPG, OBS_DIM, sr_update_setup
 
 from selfref.agents import make_agent
 from selfref.replay import Batch
@@ -72,13 +72,19 @@ def shares(perf_script: str) -> dict[str, dict[str, float]]:
     return out
 
 
-def sample(domain: str, seconds: float, perf: str) -> tuple[float, dict[str, dict[str, float]]]:
-    """(ms an update while sampled, per-thread shares) of RND updates on `domain`."""
+def sample(
+    domain: str, seconds: float, perf: str, sr: bool
+) -> tuple[float, dict[str, dict[str, float]]]:
+    """(ms an update while sampled, per-thread shares) of RND (+ SR) updates on `domain`."""
     torch.manual_seed(0)
     obs, act = OBS_DIM[domain], ACTION_DIM[domain]
-    agent = make_agent("rnd", obs, act, torch.device("cpu"), DDPG, {}, 0)
-    batch = Batch(torch.randn(512, obs), torch.rand(512, act) * 2 - 1, torch.randn(512, 1),
-                  torch.full((512, 1), 0.99), torch.randn(512, obs))  # fmt: skip
+    if sr:  # the paper's 100k window; the batch's retrieved states are gathered in the update
+        agent, replay = sr_update_setup(domain)
+        batch = replay.sample(512)
+    else:
+        agent = make_agent("rnd", obs, act, torch.device("cpu"), DDPG, {}, 0)
+        batch = Batch(torch.randn(512, obs), torch.rand(512, act) * 2 - 1, torch.randn(512, 1),
+                      torch.full((512, 1), 0.99), torch.randn(512, obs))  # fmt: skip
     for _ in range(30):  # warm-up
         agent.update(batch, 10_000, reward_free=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -104,6 +110,7 @@ def main() -> None:
     parser.add_argument("--domains", nargs="+", default=["walker", "quadruped"], choices=OBS_DIM)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seconds", type=float, default=8.0, help="how long perf samples")
+    parser.add_argument("--sr", action="store_true", help="RND + Self-Reference (window 100k)")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = parser.parse_args()
     perf = shutil.which("perf")
@@ -114,14 +121,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     results = {}
     for domain in args.domains:
-        update_ms, threads = sample(domain, args.seconds, perf)
+        update_ms, threads = sample(domain, args.seconds, perf, args.sr)
         results[domain] = {"update_ms": update_ms, "threads": threads}
-        print(f"{domain}, {args.threads} threads: {update_ms:.1f} ms an update while sampled")
+        name = "RND + SR" if args.sr else "RND"
+        print(f"{name}, {domain}, {args.threads} threads: {update_ms:.1f} ms an update, sampled")
         print(f"{'':10s}" + "".join(f"{c:>14s}" for c in CATEGORIES))
         for name, row in threads.items():
             print(f"{name:10s}" + "".join(f"{100 * row[c]:13.1f}%" for c in CATEGORIES))
     if args.out:
         meta = {"machine": platform.processor() or platform.machine(), "threads": args.threads,
+                "sr": args.sr,
                 "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                 "command": " ".join(["python", *sys.argv])}  # fmt: skip
         args.out.write_text(json.dumps({"meta": meta, **results}, indent=2) + "\n")
