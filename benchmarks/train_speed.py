@@ -104,7 +104,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", nargs="+", default=["rnd"], help="e.g. all ten methods")
     parser.add_argument("--domains", nargs="+", default=["walker", "quadruped"])
-    parser.add_argument("--episodes", type=int, default=5, help="timed episodes after seeding")
+    parser.add_argument(
+        "--episodes", type=int, default=5, help="episodes after seeding; the first is a warm-up"
+    )
     parser.add_argument("--matmul-precision", default="highest")
     parser.add_argument("--sr", nargs="+", default=["off"], choices=["off", "on"])
     parser.add_argument("--sr-prefill", type=int, default=100_000)
@@ -113,6 +115,10 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/train_speed.json"))
     args = parser.parse_args()
+    if args.episodes < 2:
+        parser.error(
+            f"--episodes {args.episodes}: at least 2 (the first after seeding is not timed)"
+        )
 
     rows = []
     combos = [(a, d, sr) for a in args.agents for d in args.domains for sr in args.sr]
