@@ -25,11 +25,10 @@ from typing import Any
 import torch
 import torch._inductor.config as inductor_config
 import torch.nn.functional as F
-from sr_overhead import ACTION_DIM, DDPG, OBS_DIM
+from sr_overhead import OBS_DIM, rnd_update_setup
 from torch import Tensor
 from torch.func import functional_call, grad_and_value
 
-from selfref.agents import make_agent
 from selfref.agents.ddpg import DDPG as Agent
 from selfref.replay import Batch
 from selfref.utils import flush_denormals, keep_freed_memory
@@ -38,12 +37,7 @@ STEP = 10_000  # past the seed frames: the schedule's stddev is DDPG["stddev_sch
 
 
 def build(domain: str) -> tuple[Agent, Batch]:
-    torch.manual_seed(0)
-    obs, act = OBS_DIM[domain], ACTION_DIM[domain]
-    agent = make_agent("rnd", obs, act, torch.device("cpu"), DDPG, {}, 0)
-    batch = Batch(torch.randn(512, obs), torch.rand(512, act) * 2 - 1, torch.randn(512, 1),
-                  torch.full((512, 1), 0.99), torch.randn(512, obs))  # fmt: skip
-    return agent, batch
+    return rnd_update_setup(domain)
 
 
 class CompiledUpdate:

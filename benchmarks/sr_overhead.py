@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from selfref.replay import ReplayBuffer
+from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SRConfig, make_agent
 from selfref.sr.memory import archive_size
 from selfref.utils import flush_denormals
@@ -89,6 +89,17 @@ def act_plain_ms(domain: str, repeats: int) -> float:
         if i >= 10:
             times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))
+
+
+def rnd_update_setup(domain: str) -> tuple[Any, Batch]:
+    """A fresh RND agent (seed 0) and a fixed random batch of 512: what the update benchmarks
+    time (an update's cost does not depend on the values)."""
+    torch.manual_seed(0)
+    obs, act = OBS_DIM[domain], ACTION_DIM[domain]
+    agent = make_agent("rnd", obs, act, torch.device("cpu"), DDPG, {}, 0)
+    batch = Batch(torch.randn(512, obs), torch.rand(512, act) * 2 - 1, torch.randn(512, 1),
+                  torch.full((512, 1), 0.99), torch.randn(512, obs))  # fmt: skip
+    return agent, batch
 
 
 def sr_update_setup(domain: str) -> tuple[Any, ReplayBuffer]:

@@ -26,11 +26,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from sr_overhead import ACTION_DIM, DDPG, OBS_DIM  # the same settings as its benchmarks
+from sr_overhead import OBS_DIM, rnd_update_setup  # the same settings as its benchmarks
 from torch.utils.flop_counter import FlopCounterMode
 
-from selfref.agents import make_agent
-from selfref.replay import Batch
 from selfref.utils import flush_denormals, keep_freed_memory
 
 PHASES = ("update_and_reward", "update_critic", "update_actor")
@@ -48,11 +46,7 @@ def matmul_peak(repeats: int = 300) -> float:
 
 
 def phases(domain: str, updates: int, repeats: int) -> dict[str, Any]:
-    torch.manual_seed(0)
-    obs, act = OBS_DIM[domain], ACTION_DIM[domain]
-    agent = make_agent("rnd", obs, act, torch.device("cpu"), DDPG, {}, 0)
-    batch = Batch(torch.randn(512, obs), torch.rand(512, act) * 2 - 1, torch.randn(512, 1),
-                  torch.full((512, 1), 0.99), torch.randn(512, obs))  # fmt: skip
+    agent, batch = rnd_update_setup(domain)
     calls: dict[str, Callable[[], Any]] = {
         "update_and_reward": lambda: agent.method.update_and_reward(batch, 10_000),
         "update_critic": lambda: agent.update_critic(batch, batch.reward, None, 10_000),

@@ -28,10 +28,8 @@ import time
 from pathlib import Path
 
 import torch
-from sr_overhead import ACTION_DIM, DDPG, OBS_DIM, sr_update_setup
+from sr_overhead import OBS_DIM, rnd_update_setup, sr_update_setup
 
-from selfref.agents import make_agent
-from selfref.replay import Batch
 from selfref.utils import flush_denormals, keep_freed_memory
 
 CATEGORIES = ("gemm", "gemm packing", "vector math", "aten kernels", "openmp wait", "framework")
@@ -76,15 +74,11 @@ def sample(
     domain: str, seconds: float, perf: str, sr: bool
 ) -> tuple[float, dict[str, dict[str, float]]]:
     """(ms an update while sampled, per-thread shares) of RND (+ SR) updates on `domain`."""
-    torch.manual_seed(0)
-    obs, act = OBS_DIM[domain], ACTION_DIM[domain]
     if sr:  # the paper's 100k window; the batch's retrieved states are gathered in the update
         agent, replay = sr_update_setup(domain)
         batch = replay.sample(512)
     else:
-        agent = make_agent("rnd", obs, act, torch.device("cpu"), DDPG, {}, 0)
-        batch = Batch(torch.randn(512, obs), torch.rand(512, act) * 2 - 1, torch.randn(512, 1),
-                      torch.full((512, 1), 0.99), torch.randn(512, obs))  # fmt: skip
+        agent, batch = rnd_update_setup(domain)
     for _ in range(30):  # warm-up
         agent.update(batch, 10_000, reward_free=True)
     with tempfile.TemporaryDirectory() as tmp:
