@@ -12,6 +12,7 @@ above 1 is acting, buffer, logging and loop overhead. All figures come from the 
     python benchmarks/train_speed.py --domains walker --episodes 3 \
         --agents icm disagreement rnd apt proto diayn smm aps cic moss   # all ten, ~9 min
     python benchmarks/train_speed.py --sr off on          # Self-Reference vs none, same run
+    python benchmarks/train_speed.py --compile off on     # compile=true vs the eager update
 
 With `--sr on` the reference memory is first filled with `--sr-prefill` synthetic states (default
 100k, the paper's window), so retrieval is timed at its paper-setting size from the first frame.
@@ -110,6 +111,7 @@ def main() -> None:
     parser.add_argument("--matmul-precision", default="highest")
     parser.add_argument("--sr", nargs="+", default=["off"], choices=["off", "on"])
     parser.add_argument("--sr-prefill", type=int, default=100_000)
+    parser.add_argument("--compile", nargs="+", default=["off"], choices=["off", "on"])
     parser.add_argument(
         "--rounds", type=int, default=1, help="repeat all runs, interleaved; report medians"
     )
@@ -121,20 +123,30 @@ def main() -> None:
         )
 
     rows = []
-    combos = [(a, d, sr) for a in args.agents for d in args.domains for sr in args.sr]
-    measured: dict[tuple[str, str, str], list[dict]] = {c: [] for c in combos}
+    combos = [
+        (a, d, sr, c)
+        for a in args.agents
+        for d in args.domains
+        for sr in args.sr
+        for c in args.compile
+    ]
+    measured: dict[tuple[str, str, str, str], list[dict]] = {c: [] for c in combos}
     for _ in range(args.rounds):  # interleaved, so a noisy neighbour hits every variant alike
-        for agent, domain, sr in combos:
-            measured[(agent, domain, sr)].append(
+        for agent, domain, sr, comp in combos:
+            measured[(agent, domain, sr, comp)].append(
                 loop_timings(
                     agent,
                     domain,
                     args.episodes,
-                    [f"matmul_precision={args.matmul_precision}", f"sr={sr}"],
+                    [
+                        f"matmul_precision={args.matmul_precision}",
+                        f"sr={sr}",
+                        f"compile={'true' if comp == 'on' else 'false'}",
+                    ],
                     prefill=args.sr_prefill if sr == "on" else 0,
                 )
             )
-    for (agent, domain, sr), runs in measured.items():
+    for (agent, domain, sr, comp), runs in measured.items():
         m = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
         floor = m["env_step_ms"] + m["update_ms"] / m["update_every"]
         frame = 1e3 / m["fps"]
@@ -143,6 +155,7 @@ def main() -> None:
                 "agent": agent,
                 "domain": domain,
                 "sr": sr,
+                "compile": comp,
                 "fps": m["fps"],
                 "retrieval_ms": m["retrieval_ms"],
                 "env_step_ms": m["env_step_ms"],
@@ -158,8 +171,10 @@ def main() -> None:
 
     table = pd.DataFrame(rows)
     if "on" in args.sr and "off" in args.sr:
-        base = table[table.sr == "off"].set_index(["agent", "domain"])["fps"]
-        table["fps/fps_no_sr"] = [r.fps / base[(r.agent, r.domain)] for r in table.itertuples()]
+        base = table[table.sr == "off"].set_index(["agent", "domain", "compile"])["fps"]
+        table["fps/fps_no_sr"] = [
+            r.fps / base[(r.agent, r.domain, r.compile)] for r in table.itertuples()
+        ]
     print()
     print(
         f"matmul_precision={args.matmul_precision}, torch {torch.__version__}, "

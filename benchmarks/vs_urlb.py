@@ -7,6 +7,8 @@ same settings: states, RND, reward-free, hidden 256, batch 512, nstep 3, an upda
 4000 seed frames, CPU, URLB with one replay worker, no video / TensorBoard / wandb / evaluation.
 A third variant is selfref's RND + Self-Reference (`sr=on`), also against URLB's plain RND; its
 reference memory holds only this short run's states (train_speed.py --sr on times it at 100k).
+`rnd_compiled` is selfref's RND with `compile=true` (the update as one compiled graph; it
+compiles during the warm-up episode, which the FPS leaves out). It is not in the default list.
 
     git clone https://github.com/rll-research/url_benchmark /tmp/url_benchmark
     .venv/bin/python benchmarks/vs_urlb.py --urlb /tmp/url_benchmark      # 2 rounds, ~40 min
@@ -46,7 +48,12 @@ from typing import Any, NoReturn
 SEED_FRAMES = 4000
 EPISODE_FRAMES = 1000  # walker and quadruped
 SEED = 1  # URLB's default seed, on both sides
-VARIANTS = {"urlb": "URLB RND", "rnd": "selfref RND", "rnd_sr": "selfref RND+SR"}
+VARIANTS = {
+    "urlb": "URLB RND",
+    "rnd": "selfref RND",
+    "rnd_compiled": "selfref RND cmp",  # compile=true: the update as one graph
+    "rnd_sr": "selfref RND+SR",
+}
 URLB_FILES = ("pretrain.py", "pretrain.yaml", "replay_buffer.py", "agent/rnd.py", "agent/ddpg.py")
 CLONE_HINT = "get it with: git clone https://github.com/rll-research/url_benchmark DIR"
 
@@ -319,6 +326,7 @@ def command(variant: str, domain: str, run_dir: Path, setup: Setup) -> list[str]
         "agent=rnd",
         f"domain={domain}",
         f"sr={'on' if variant == 'rnd_sr' else 'off'}",
+        f"compile={'true' if variant == 'rnd_compiled' else 'false'}",
         "ddpg.hidden_dim=256",
         "ddpg.batch_size=512",
         "replay.nstep=3",
@@ -446,7 +454,9 @@ def main() -> None:
     )
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=3, help="measured episodes per run")
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument(
+        "--variants", nargs="+", default=["urlb", "rnd", "rnd_sr"], choices=list(VARIANTS)
+    )
     parser.add_argument(
         "--threads",
         type=int,

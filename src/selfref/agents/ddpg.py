@@ -10,7 +10,7 @@ composed with them.
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -22,6 +22,9 @@ from selfref.agents.extra import ExtraInput, ExtraModule
 from selfref.errors import ConfigError
 from selfref.replay import Batch
 from selfref.utils import make_adam, schedule, soft_update, weight_init
+
+if TYPE_CHECKING:
+    from selfref.agents.compiled import CompiledUpdate
 
 
 def _cat(*parts: Tensor | None) -> Tensor:
@@ -238,6 +241,14 @@ class DDPG:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_opt = make_adam(self.actor.parameters(), lr)
         self.critic_opt = make_adam(self.critic.parameters(), lr)
+        self.compiled: CompiledUpdate | None = None  # `compile_update`
+
+    def compile_update(self) -> None:
+        """Run `update` as one compiled graph from now on (`compile=true`,
+        `selfref.agents.compiled`): the same step up to float rounding."""
+        from selfref.agents.compiled import CompiledUpdate
+
+        self.compiled = CompiledUpdate(self)
 
     def _extra_module(self) -> ExtraModule | None:
         """A network's own module of the add-on, reading [obs, skill]."""
@@ -289,6 +300,8 @@ class DDPG:
     # --------------------------------------------------------------------------------- learning
     def update(self, batch: Batch, step: int, reward_free: bool) -> dict[str, float]:
         """One backbone step. `reward_free` (pretraining) swaps in the intrinsic reward."""
+        if self.compiled is not None:
+            return self.compiled(batch, step, reward_free)
         metrics: dict[str, float] = {}
         reward = batch.reward
         if reward_free:

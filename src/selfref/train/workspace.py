@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs, schema
 from selfref.agents import DDPG, check_agent
+from selfref.agents.compiled import check_compile
 from selfref.config import changed_settings, setting_defaults
 from selfref.envs.wrapper import TimeStep
 from selfref.errors import (
@@ -144,6 +145,9 @@ class Workspace:
             )
         self.urlb_sampling = OmegaConf.select(cfg, "replay.urlb_sampling", default=False)
         self.sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
+        self.compile = bool(cfg.get("compile", False))  # an older config.yaml has no key
+        if self.compile:
+            check_compile(self.agent_name, self.sr_cfg.enabled)
         #: The name runs and snapshots are filed under: the agent, plus SR and its mode.
         self.run_name = self.agent_name + self.sr_cfg.tag
         self.snapshot: dict[str, Any] | None = None
@@ -243,6 +247,8 @@ class Workspace:
                     f"these agent.* settings (pretrain and finetune with the same ones): "
                     f"{first_line(exc)}"
                 ) from None
+        if self.compile:  # after the snapshot's weights are in: nothing is read from them
+            self.agent.compile_update()
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)

@@ -1,0 +1,253 @@
+"""`compile=true`: the DDPG update (with RND's own step when pretraining RND) as one compiled graph.
+
+Why: on a CPU a batch-512 update is made of a few hundred small kernels, and a quarter of its
+time is serial framework work (Python, the dispatcher, autograd, the optimiser wrapper) while the
+second core waits (`benchmarks/update_threads.py`). Compiling the eager update as it is breaks
+into graphs at every `.item()`, `zero_grad` and `autograd.grad` and is slower. Here the same
+step is written once more as a pure function of the parameters, Adam's moments and the batch —
+gradients from `torch.func`, Adam's arithmetic as `torch.optim.Adam` does it, the soft update —
+and compiled whole (`torch.compile(fullgraph=True)`), so one call runs one graph.
+
+The step is `DDPG.update`'s (and `RND.update_and_reward`'s), term for term: the same losses, the
+same order of optimiser steps (RND, critic, then the actor against the stepped critic), the same
+exploration noise (drawn outside the graph in the order the eager update draws it). Only float
+rounding differs (fused kernels reassociate sums), so seeded runs are deterministic but not
+bit-identical to `compile=false`; `tests/test_compiled.py` checks parameters and metrics against
+the eager update. The optimisers' own state tensors are read and written in place, so a
+checkpoint is the same file in both modes and a run may resume in either. Compiling takes about
+a minute at a run's first update (pretraining and finetuning compile one graph each).
+
+Supported: `agent=ddpg` (finetuning) and `agent=rnd`, without Self-Reference; other methods
+(their updates are not written functionally yet) and `sr=on` are refused (`check_compile`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.func import functional_call, grad_and_value
+
+from selfref.errors import ConfigError
+from selfref.replay import Batch
+
+if TYPE_CHECKING:
+    from selfref.agents.ddpg import DDPG
+    from selfref.agents.rnd import RND
+
+#: The agents whose update `compile=true` can run.
+COMPILABLE = ("ddpg", "rnd")
+
+Params = dict[str, Tensor]
+Moments = tuple[list[Tensor], list[Tensor], list[Tensor]]  # exp_avg, exp_avg_sq, step
+Nets = dict[str, Params]  # actor, critic, target (critic), predictor (RND)
+Opts = dict[str, Moments]  # actor, critic, predictor
+
+
+def check_compile(agent: str, sr: bool) -> None:
+    """Refuse, before anything is built, what `compile=true` cannot run."""
+    if agent not in COMPILABLE:
+        raise ConfigError(
+            f"compile=true does not support agent={agent}; valid choices: "
+            f"{', '.join(COMPILABLE)} (or compile=false)"
+        )
+    if sr:
+        raise ConfigError(
+            "compile=true does not support sr=on; valid choices: sr=off (or compile=false)"
+        )
+
+
+def _params(module: nn.Module) -> Params:
+    """The module's parameters as plain tensors sharing their storage: the compiled step writes
+    them in place."""
+    return {name: p.detach() for name, p in module.named_parameters()}
+
+
+def _moments(opt: torch.optim.Optimizer) -> Moments:
+    """The optimiser's Adam state, created as `torch.optim.Adam` creates it on its first step
+    when it has none yet (so either mode can take over from the other)."""
+    (group,) = opt.param_groups
+    fused = bool(group.get("fused"))
+    for p in group["params"]:
+        if not opt.state[p]:
+            step_device = p.device if fused else torch.device("cpu")
+            opt.state[p] = {
+                "step": torch.zeros((), dtype=torch.float32, device=step_device),
+                "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+            }
+    states = [opt.state[p] for p in group["params"]]
+    return (
+        [s["exp_avg"] for s in states],
+        [s["exp_avg_sq"] for s in states],
+        [s["step"] for s in states],
+    )
+
+
+def _hyper(opt: torch.optim.Optimizer) -> tuple[float, float, float, float]:
+    (group,) = opt.param_groups
+    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+        raise ConfigError("compile=true runs plain Adam only (no weight decay, amsgrad, maximize)")
+    (b1, b2), lr, eps = group["betas"], group["lr"], group["eps"]
+    return float(lr), float(b1), float(b2), float(eps)
+
+
+def adam_(params: Params, grads: Params, moments: Moments, hyper: tuple[float, ...]) -> None:
+    """`torch.optim.Adam`'s step (no weight decay, amsgrad or maximize), in place."""
+    lr, b1, b2, eps = hyper
+    exp_avg, exp_avg_sq, steps = moments
+    for p, g, m, v, t in zip(params.values(), grads.values(), exp_avg, exp_avg_sq, steps,
+                             strict=True):  # fmt: skip
+        t.add_(1)
+        m.lerp_(g, 1 - b1)
+        v.mul_(b2).addcmul_(g, g, value=1 - b2)
+        bias1 = 1 - b1**t
+        bias2 = 1 - b2**t
+        denom = (v.sqrt() / bias2.sqrt()).add_(eps)
+        p.sub_(m / denom * (lr / bias1))
+
+
+def _clipped(noise: Tensor, std: Tensor, clip: float) -> Tensor:
+    return (noise * std).clamp(-clip, clip)
+
+
+class CompiledUpdate:
+    """`DDPG.update` for agents `check_compile` accepts, as one compiled graph per phase."""
+
+    METRICS_PRETRAIN = (
+        "intr/rnd_loss", "intr/rnd_error_std", "train/intr_reward",
+        "train/critic_loss", "train/critic_q1", "train/critic_target_q", "train/actor_loss",
+    )  # fmt: skip
+    METRICS_FINETUNE = (
+        "train/extr_reward",
+        "train/critic_loss", "train/critic_q1", "train/critic_target_q", "train/actor_loss",
+    )  # fmt: skip
+
+    def __init__(
+        self, agent: DDPG, compiler: Callable[..., Callable[..., Tensor]] | None = None
+    ) -> None:
+        """`compiler` turns each step function into what is called (default: torch.compile with
+        fullgraph=True; the tests pass the identity, to check the function itself quickly)."""
+        check_compile(agent.name, agent.extra is not None)
+        self.agent = agent
+        self.rnd: RND | None = agent.method  # type: ignore[assignment]
+        compile_ = compiler or (lambda f: torch.compile(f, fullgraph=True))
+        self._pretrain = compile_(self._pretrain_step)
+        self._finetune = compile_(self._finetune_step)
+
+    # ------------------------------------------------------------------------------ the call
+    def __call__(self, batch: Batch, step: int, reward_free: bool) -> dict[str, float]:
+        agent = self.agent
+        std = torch.tensor(agent.stddev(step), device=agent.device)
+        # drawn here, in the order the eager update draws them: the target's, then the actor's
+        target_noise = torch.randn_like(batch.action)
+        actor_noise = torch.randn_like(batch.action)
+        nets: Nets = {
+            "actor": _params(agent.actor),
+            "critic": _params(agent.critic),
+            "target": _params(agent.critic_target),
+        }
+        moments: Opts = {"actor": _moments(agent.actor_opt), "critic": _moments(agent.critic_opt)}
+        tensors = (batch.obs, batch.action, batch.reward, batch.discount, batch.next_obs,
+                   target_noise, actor_noise, std)  # fmt: skip
+        if reward_free:
+            if self.rnd is None:
+                raise ConfigError("agent=ddpg has no intrinsic reward and cannot pretrain")
+            nets["predictor"] = _params(self.rnd.predictor)
+            moments["predictor"] = _moments(self.rnd.opt)
+            values = self._pretrain(nets, moments, *tensors)
+            names: tuple[str, ...] = self.METRICS_PRETRAIN
+        else:
+            values = self._finetune(nets, moments, *tensors)
+            names = self.METRICS_FINETUNE
+        return dict(zip(names, values.tolist(), strict=True))
+
+    # ----------------------------------------------------------------------------- the steps
+    def _pretrain_step(self, nets: Nets, moments: Opts, obs: Tensor, action: Tensor,
+                       reward: Tensor, discount: Tensor, next_obs: Tensor, target_noise: Tensor,
+                       actor_noise: Tensor, std: Tensor) -> Tensor:  # fmt: skip
+        reward, rnd_metrics = self._rnd_step(nets, moments, obs)
+        backbone = self._backbone_step(nets, moments, obs, action, reward, discount, next_obs,
+                                       target_noise, actor_noise, std)  # fmt: skip
+        return torch.cat([rnd_metrics, reward.mean().view(1), backbone])
+
+    def _finetune_step(self, nets: Nets, moments: Opts, obs: Tensor, action: Tensor,
+                       reward: Tensor, discount: Tensor, next_obs: Tensor, target_noise: Tensor,
+                       actor_noise: Tensor, std: Tensor) -> Tensor:  # fmt: skip
+        backbone = self._backbone_step(nets, moments, obs, action, reward, discount, next_obs,
+                                       target_noise, actor_noise, std)  # fmt: skip
+        return torch.cat([reward.mean().view(1), backbone])
+
+    def _rnd_step(self, nets: Nets, moments: Opts, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """`RND.update_and_reward`: the predictor's step on the batch's states, and their reward."""
+        rnd = self.rnd
+        assert rnd is not None
+        hyper = _hyper(rnd.opt)
+
+        def embed() -> Tensor:  # BatchNorm in training mode, as `rnd.normalize(obs)`
+            bn = rnd.normalize
+            assert bn.momentum is not None  # RND's: an exponential average, as URLB's
+            bn.num_batches_tracked.add_(1)  # type: ignore[union-attr]
+            x = F.batch_norm(obs, bn.running_mean, bn.running_var, training=True,
+                             momentum=bn.momentum, eps=bn.eps)  # fmt: skip
+            return x.clamp(-rnd.clip_val, rnd.clip_val)
+
+        x = embed()
+        with torch.no_grad():
+            goal = rnd.target(x)
+
+        def loss_fn(p: Params) -> tuple[Tensor, Tensor]:
+            prediction = functional_call(rnd.predictor, p, (x,))
+            return F.mse_loss(prediction, goal), prediction
+
+        grads, (loss, prediction) = grad_and_value(loss_fn, has_aux=True)(nets["predictor"])
+        with torch.no_grad():
+            error = (prediction - goal).square().mean(dim=-1, keepdim=True)
+        adam_(nets["predictor"], grads, moments["predictor"], hyper)
+        if rnd.reward_after_update:  # URLB's second pass, one Adam step later
+            with torch.no_grad():
+                x = embed()
+                error = (rnd.predictor(x) - rnd.target(x)).square().mean(dim=-1, keepdim=True)
+        rnd.error_rms.update(error)
+        error_std = rnd.error_rms.var.sqrt()
+        reward = rnd.scale * error / (error_std + 1e-8)
+        return reward, torch.cat([loss.detach().view(1), error_std.view(1)])
+
+    def _backbone_step(self, nets: Nets, moments: Opts, obs: Tensor, action: Tensor,
+                       reward: Tensor, discount: Tensor, next_obs: Tensor, target_noise: Tensor,
+                       actor_noise: Tensor, std: Tensor) -> Tensor:  # fmt: skip
+        """`DDPG.update_critic`, `update_actor` and the soft update; returns their metrics."""
+        agent = self.agent
+        clip = agent.stddev_clip
+        with torch.no_grad():
+            next_mu = functional_call(agent.actor, nets["actor"], (next_obs,))
+            next_action = (next_mu + _clipped(target_noise, std, clip)).clamp(-1.0, 1.0)
+            target_q = functional_call(agent.critic_target, nets["target"], (next_obs, next_action))
+            target_q = target_q.min(dim=0).values
+            target = reward + discount * target_q
+
+        def critic_loss(p: Params) -> tuple[Tensor, Tensor]:
+            q = functional_call(agent.critic, p, (obs, action))
+            return F.mse_loss(q, target.unsqueeze(0).expand_as(q)) * q.shape[0], q
+
+        grads, (loss_c, q) = grad_and_value(critic_loss, has_aux=True)(nets["critic"])
+        adam_(nets["critic"], grads, moments["critic"], _hyper(agent.critic_opt))
+        critic = {k: v.detach() for k, v in nets["critic"].items()}  # the stepped critic
+
+        def actor_loss(p: Params) -> Tensor:
+            a = functional_call(agent.actor, p, (obs,)) + _clipped(actor_noise, std, clip)
+            a = a - a.detach() + a.detach().clamp(-1.0, 1.0)  # straight through, as noisy_action
+            return -functional_call(agent.critic, critic, (obs, a)).min(dim=0).values.mean()
+
+        grads, loss_a = grad_and_value(actor_loss)(nets["actor"])
+        adam_(nets["actor"], grads, moments["actor"], _hyper(agent.actor_opt))
+        with torch.no_grad():
+            torch._foreach_lerp_(
+                list(nets["target"].values()), list(nets["critic"].values()),
+                agent.critic_target_tau,
+            )  # fmt: skip
+        return torch.stack([loss_c.detach(), q[0].mean().detach(), target_q.mean(),
+                            loss_a.detach()])  # fmt: skip

@@ -1,0 +1,163 @@
+"""`compile=true` (selfref.agents.compiled): the functional update is the eager update.
+
+The truth here is `DDPG.update` itself, run on an identical twin agent with the same batches and
+the same seeds: the functional step (run uncompiled, which is fast) must give the same parameters,
+Adam moments, running statistics and metrics up to float rounding, for RND's pretraining step and
+DDPG's finetuning step; and the compiled graph the same again (slow: it compiles)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import random_batch
+from test_workspace import finetune, pretrain
+
+from selfref.agents import make_agent
+from selfref.agents.compiled import CompiledUpdate, check_compile
+from selfref.agents.ddpg import DDPG
+from selfref.errors import ConfigError
+
+OBS, ACT = 24, 6
+DDPG_SETTINGS = {"hidden_dim": 64, "lr": 1e-3, "critic_target_tau": 0.01,
+                 "stddev_schedule": "linear(1.0,0.1,50)", "stddev_clip": 0.3}  # fmt: skip
+
+
+def twins(name: str, **method: object) -> tuple[DDPG, DDPG]:
+    agents = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        agents.append(make_agent(name, OBS, ACT, torch.device("cpu"), DDPG_SETTINGS, method, 0))
+    return agents[0], agents[1]
+
+
+def uncompiled(agent: DDPG) -> None:
+    agent.compiled = CompiledUpdate(agent, compiler=lambda f: f)
+
+
+def train(agent: DDPG, updates: int, reward_free: bool, start: int = 0) -> list[dict[str, float]]:
+    out = []
+    for i in range(start, start + updates):
+        torch.manual_seed(100 + i)  # the exploration noise of update i, the same for both
+        out.append(agent.update(random_batch(OBS, ACT, 64, seed=i), i, reward_free))
+    return out
+
+
+def state(agent: DDPG) -> dict[str, torch.Tensor]:
+    """Every learned tensor: networks, the method's (with BatchNorm's and the RMS's running
+    statistics), and the Adam moments and step counts."""
+    flat = {}
+    for net in ("actor", "critic", "critic_target"):
+        flat.update({f"{net}.{k}": v for k, v in getattr(agent, net).state_dict().items()})
+    opts = {"actor_opt": agent.actor_opt, "critic_opt": agent.critic_opt}
+    if agent.method is not None:
+        flat.update({f"method.{k}": v for k, v in agent.method.state_dict().items()})
+        opts.update({f"method_{k}": o for k, o in agent.method.optimizers().items()})
+    for name, opt in opts.items():
+        for i, s in opt.state_dict()["state"].items():
+            flat.update({f"{name}.{i}.{k}": v for k, v in s.items()})
+    return flat
+
+
+def assert_same(a: DDPG, b: DDPG, atol: float = 1e-5) -> None:
+    sa, sb = state(a), state(b)
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert sa[k].dtype == sb[k].dtype, k
+        torch.testing.assert_close(sb[k], sa[k], atol=atol, rtol=1e-4, msg=k)
+
+
+def assert_metrics(a: list[dict[str, float]], b: list[dict[str, float]]) -> None:
+    assert [sorted(m) for m in a] == [sorted(m) for m in b]
+    for ma, mb in zip(a, b, strict=True):
+        for k in ma:
+            assert mb[k] == pytest.approx(ma[k], rel=1e-4, abs=1e-5), k
+
+
+@pytest.mark.parametrize("reward_after_update", [False, True])
+def test_rnd_pretraining_step_matches_the_eager_update(reward_after_update):
+    eager, functional = twins("rnd", rep_dim=16, reward_after_update=reward_after_update)
+    uncompiled(functional)
+    assert_metrics(train(eager, 30, True), train(functional, 30, True))
+    assert_same(eager, functional)
+    # the update really moved everything compared, so the comparison could fail
+    fresh, _ = twins("rnd", rep_dim=16)
+    moved = state(fresh)
+    assert all(not torch.equal(moved[k], v) for k, v in state(eager).items()
+               if k.startswith(("actor.", "critic.", "method.predictor.")))  # fmt: skip
+    assert state(functional)["method.normalize.num_batches_tracked"] == 30 * (
+        1 + reward_after_update
+    )
+
+
+def test_ddpg_finetuning_step_matches_the_eager_update():
+    eager, functional = twins("ddpg")
+    uncompiled(functional)
+    assert_metrics(train(eager, 30, False), train(functional, 30, False))
+    assert_same(eager, functional)
+
+
+def test_an_rnd_agent_finetunes_without_touching_its_predictor():
+    eager, functional = twins("rnd", rep_dim=16)
+    uncompiled(functional)
+    before = {k: v.clone() for k, v in functional.method.state_dict().items()}  # type: ignore[union-attr]
+    assert_metrics(train(eager, 10, False), train(functional, 10, False))
+    assert_same(eager, functional)
+    after = functional.method.state_dict()  # type: ignore[union-attr]
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_either_mode_takes_over_from_the_other():
+    """The optimisers' own state is read and written, so a checkpoint resumes in either mode."""
+    reference, mixed = twins("rnd", rep_dim=16)
+    train(reference, 20, True)
+    uncompiled(mixed)
+    train(mixed, 10, True)  # functional first: it creates Adam's state as Adam would
+    mixed.compiled = None
+    train(mixed, 5, True, start=10)  # eager, on the functional step's moments
+    uncompiled(mixed)
+    train(mixed, 5, True, start=15)
+    assert_same(reference, mixed)
+    assert all(float(s["step"]) == 20 for s in mixed.actor_opt.state_dict()["state"].values())
+
+
+@pytest.mark.parametrize(
+    ("agent", "sr", "message"),
+    [
+        ("icm", False, r"compile=true does not support agent=icm; valid choices: ddpg, rnd"),
+        ("rnd", True, r"compile=true does not support sr=on; valid choices: sr=off"),
+    ],
+)
+def test_what_it_cannot_run_is_refused_in_one_line(agent, sr, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        check_compile(agent, sr)
+    assert "\n" not in str(info.value)
+
+
+def test_a_run_with_compile_and_sr_is_refused_before_anything_is_written(tmp_path: Path, tiny):
+    with pytest.raises(ConfigError, match="compile=true does not support sr=on"):
+        pretrain(tmp_path, tiny, compile="true", sr="on")
+    assert not any(tmp_path.rglob("*.csv"))
+
+
+@pytest.mark.slow
+def test_the_compiled_graph_matches_the_eager_update():
+    eager, compiled = twins("rnd", rep_dim=16)
+    compiled.compile_update()
+    assert_metrics(train(eager, 5, True), train(compiled, 5, True))
+    assert_same(eager, compiled)
+    eager, compiled = twins("ddpg")
+    compiled.compile_update()
+    assert_metrics(train(eager, 5, False), train(compiled, 5, False))
+    assert_same(eager, compiled)
+
+
+@pytest.mark.slow
+def test_a_compiled_pretraining_and_finetuning_run_end_to_end(tmp_path: Path, tiny):
+    ws = pretrain(tmp_path, tiny, compile="true")
+    assert ws.agent.compiled is not None
+    assert (ws.run_dir / "train.csv").read_text().count("\n") > 1
+    run = finetune(tmp_path, tiny, compile="true")
+    run.run()
+    assert run.agent.compiled is not None and (run.run_dir / "result.json").exists()
