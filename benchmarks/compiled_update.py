@@ -7,8 +7,11 @@
 Two RND agents at the paper's settings (hidden 256, batch 512) from the same seed, one with
 `DDPG.compile_update()` (selfref.agents.compiled); one update of each on the same batch and
 noise must give the same parameters up to float rounding (checked first, so a timing is never of
-a different function), then alternating blocks of updates on a fixed batch are timed (compile
-time excluded; the median of the rounds' ratios). The floor is the update's matmul FLOPs (torch's
+a different function: at most 1 in 10,000 entries may differ by more than 1e-6, and none by more
+than 2·lr, the most Adam's first step moves an entry whose gradient is ≈ 0 and rounds to the
+other sign — which another thread count's reduction order does to a few), then alternating
+blocks of updates on a fixed batch are timed (compile time excluded; the median of the rounds'
+ratios). The floor is the update's matmul FLOPs (torch's
 FLOP counter) at the best GFLOP/s this machine reaches on a large square product: no
 implementation of the same update can take less. Run it on an idle machine.
 """
@@ -53,9 +56,12 @@ def update_gflop(domain: str) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def same_step(domain: str, mode: str | None) -> tuple[float, Callable[[], Any], Callable[[], Any]]:
-    """The largest parameter difference after one update, eager vs compiled; and the two
-    updates (timed next, so the graph compiles once)."""
+def same_step(
+    domain: str, mode: str | None
+) -> tuple[float, float, float, Callable[[], Any], Callable[[], Any]]:
+    """The largest parameter difference after one update, eager vs compiled, the share of
+    entries that differ by more than 1e-6, the learning rate; and the two updates (timed next,
+    so the graph compiles once)."""
     eager, batch = rnd_update_setup(domain)
     compiled, _ = rnd_update_setup(domain)
     compiled.compile_update()
@@ -67,12 +73,17 @@ def same_step(domain: str, mode: str | None) -> tuple[float, Callable[[], Any], 
     eager.update(batch, STEP, reward_free=True)
     torch.manual_seed(1)
     compiled.update(batch, STEP, reward_free=True)
-    gap = 0.0
+    gap, entries, off = 0.0, 0, 0
     for name in ("actor", "critic", "critic_target"):
         a, c = getattr(eager, name).state_dict(), getattr(compiled, name).state_dict()
-        gap = max(gap, *((a[k] - c[k]).abs().max().item() for k in a))
+        for k in a:
+            diff = (a[k] - c[k]).abs()
+            gap, entries = max(gap, diff.max().item()), entries + diff.numel()
+            off += int((diff > 1e-6).sum())
     return (
         gap,
+        off / entries,
+        eager.actor_opt.param_groups[0]["lr"],
         lambda: eager.update(batch, STEP, reward_free=True),
         lambda: compiled.update(batch, STEP, reward_free=True),
     )
@@ -80,10 +91,13 @@ def same_step(domain: str, mode: str | None) -> tuple[float, Callable[[], Any], 
 
 def measure(domain: str, rounds: int, updates: int, mode: str | None) -> dict[str, Any]:
     t0 = time.perf_counter()
-    gap, eager, compiled = same_step(domain, mode)
+    gap, share, lr, eager, compiled = same_step(domain, mode)
     compile_s = time.perf_counter() - t0
-    if gap > 1e-4:
-        raise SystemExit(f"{domain}: the compiled update differs by {gap:.2e}: no timing")
+    if share > 1e-4 or gap > 2.01 * lr:
+        raise SystemExit(
+            f"{domain}: the compiled update differs (max {gap:.2e}, {share:.2e} of the entries "
+            f"by more than 1e-6; allowed 2·lr = {2 * lr:.0e} and 1e-4): no timing"
+        )
     calls = {"eager": eager, "compiled": compiled}
     blocks: dict[str, list[float]] = {name: [] for name in calls}
     for call in calls.values():
@@ -98,6 +112,7 @@ def measure(domain: str, rounds: int, updates: int, mode: str | None) -> dict[st
     gflop, peak = update_gflop(domain), best_gflops()
     return {
         "max_param_gap_after_one_update": gap,
+        "share_over_1e-6_after_one_update": share,
         "compile_s": compile_s,
         "eager_ms": statistics.median(blocks["eager"]),
         "compiled_ms": statistics.median(blocks["compiled"]),
