@@ -9,6 +9,8 @@ trajectory tables, a hand-written attention, and states that encode their own gl
 
 from __future__ import annotations
 
+import copy
+
 import io
 import math
 from typing import Any
@@ -824,6 +826,27 @@ def clone_params(module: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def changed(module: torch.nn.Module, before: dict[str, torch.Tensor]) -> set[str]:
     return {k for k, v in module.named_parameters() if not torch.equal(v, before[k])}
+
+
+@pytest.mark.parametrize("mode", ["query", "nn"])
+def test_the_actor_step_is_adams_on_the_actor_gradient(mode):
+    """Every actor parameter, the aggregator's included, moves as torch's single-tensor Adam
+    (the reference implementation) moves it on the same gradient. CPU fused Adam reads a strided
+    gradient as if it were contiguous; the key encoder's gradient from `autograd.grad` is one."""
+    agent = sr_agent("rnd", sr_cfg(mode), seed=1)
+    replay, _ = fill_replay(agent, 4, np.random.default_rng(5))
+    reference = copy.deepcopy(agent)
+    lr = reference.actor_opt.param_groups[0]["lr"]
+    reference.actor_opt = torch.optim.Adam(reference.actor.parameters(), lr=lr, foreach=False)
+    for step in range(3):
+        batch = replay.sample(32)
+        for a in (agent, reference):
+            torch.manual_seed(step)
+            a.update(batch, 100 + step, reward_free=True)
+    got, want = dict(agent.actor.named_parameters()), dict(reference.actor.named_parameters())
+    assert any(k.startswith("aggregator.k_enc") for k in got)
+    for k in want:
+        torch.testing.assert_close(got[k], want[k], atol=1e-6, rtol=1e-5, msg=k)
 
 
 # ------------------------------------------------------- 7. frozen critic aggregator in finetune

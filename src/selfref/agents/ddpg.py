@@ -392,6 +392,11 @@ class DDPG:
         params = list(self.actor.parameters())
         grads = torch.autograd.grad(loss, params, allow_unused=True)
         for p, g in zip(params, grads, strict=True):
+            # In the parameter's layout, as backward() would leave it: autograd.grad may return
+            # a strided view (SR's key encoder: a slice of the attention's folded query map),
+            # and CPU fused Adam reads every gradient as if it were contiguous (torch 2.13).
+            if g is not None and g.stride() != p.stride():
+                g = torch.empty_like(p).copy_(g)
             p.grad = g
         self.actor_opt.step()
         return {"train/actor_loss": loss.item()}
