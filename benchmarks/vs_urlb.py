@@ -7,8 +7,9 @@ same settings: states, RND, reward-free, hidden 256, batch 512, nstep 3, an upda
 4000 seed frames, CPU, URLB with one replay worker, no video / TensorBoard / wandb / evaluation.
 A third variant is selfref's RND + Self-Reference (`sr=on`), also against URLB's plain RND; its
 reference memory holds only this short run's states (train_speed.py --sr on times it at 100k).
-`rnd_compiled` is selfref's RND with `compile=true` (the update as one compiled graph; it
-compiles during the warm-up episode, which the FPS leaves out). It is not in the default list.
+`rnd_compiled` and `rnd_sr_compiled` are selfref's RND and RND + SR with `compile=true` (the
+update as one compiled graph; it compiles during the warm-up episode, which the FPS leaves
+out). They are not in the default list.
 
     git clone https://github.com/rll-research/url_benchmark /tmp/url_benchmark
     .venv/bin/python benchmarks/vs_urlb.py --urlb /tmp/url_benchmark      # 2 rounds, ~40 min
@@ -53,6 +54,7 @@ VARIANTS = {
     "rnd": "selfref RND",
     "rnd_compiled": "selfref RND cmp",  # compile=true: the update as one graph
     "rnd_sr": "selfref RND+SR",
+    "rnd_sr_compiled": "selfref RND+SR cmp",  # sr=on compile=true
 }
 URLB_FILES = ("pretrain.py", "pretrain.yaml", "replay_buffer.py", "agent/rnd.py", "agent/ddpg.py")
 CLONE_HINT = "get it with: git clone https://github.com/rll-research/url_benchmark DIR"
@@ -325,8 +327,8 @@ def command(variant: str, domain: str, run_dir: Path, setup: Setup) -> list[str]
         "pretrain",
         "agent=rnd",
         f"domain={domain}",
-        f"sr={'on' if variant == 'rnd_sr' else 'off'}",
-        f"compile={'true' if variant == 'rnd_compiled' else 'false'}",
+        f"sr={'on' if variant.startswith('rnd_sr') else 'off'}",
+        f"compile={'true' if variant.endswith('_compiled') else 'false'}",
         "ddpg.hidden_dim=256",
         "ddpg.batch_size=512",
         "replay.nstep=3",

@@ -7,17 +7,23 @@ DDPG's finetuning step; and the compiled graph the same again (slow: it compiles
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+from conftest import TINY_SR, compose_cfg
 from helpers import random_batch
+from test_sr import fill_replay, sr_agent, sr_cfg
 from test_workspace import finetune, pretrain
 
 from selfref.agents import make_agent
 from selfref.agents.compiled import CompiledUpdate, check_compile
 from selfref.agents.ddpg import DDPG
 from selfref.errors import ConfigError
+from selfref.replay import ReplayBuffer
+from selfref.train.workspace import Workspace
 
 OBS, ACT = 24, 6
 DDPG_SETTINGS = {"hidden_dim": 64, "lr": 1e-3, "critic_target_tau": 0.01,
@@ -60,10 +66,12 @@ def state(agent: DDPG) -> dict[str, torch.Tensor]:
     return flat
 
 
-def assert_same(a: DDPG, b: DDPG, atol: float = 1e-5) -> None:
+def assert_same(a: DDPG, b: DDPG, atol: float = 1e-5, skip: tuple[str, ...] = ()) -> None:
     sa, sb = state(a), state(b)
     assert sa.keys() == sb.keys()
     for k in sa:
+        if k.endswith(skip):
+            continue
         assert sa[k].dtype == sb[k].dtype, k
         torch.testing.assert_close(sb[k], sa[k], atol=atol, rtol=1e-4, msg=k)
 
@@ -122,22 +130,98 @@ def test_either_mode_takes_over_from_the_other():
     assert all(float(s["step"]) == 20 for s in mixed.actor_opt.state_dict()["state"].values())
 
 
+# ---------------------------------------------------------------------- with Self-Reference
+def sr_twins(
+    cfg_kw: dict[str, object], finetune_from: bool = False
+) -> tuple[DDPG, DDPG, ReplayBuffer]:
+    """An RND + SR agent that has acted (memory and replay filled by the training loop's
+    protocol) and an exact copy of it; with `finetune_from`, a finetuning agent initialised
+    from a pretrained one's snapshot (critic aggregator frozen by default)."""
+    rng = np.random.default_rng(3)
+    cfg = sr_cfg(**cfg_kw)  # type: ignore[arg-type]
+    agent = sr_agent("rnd", cfg, seed=1)
+    if finetune_from:
+        fill_replay(agent, 4, rng)
+        pretrained, agent = agent, sr_agent("rnd", cfg, seed=2)
+        agent.init_from_pretrained(pretrained.snapshot_state_dict())
+        agent.extra.start_finetune(10)
+    replay, _ = fill_replay(agent, 4, rng)
+    return agent, copy.deepcopy(agent), replay
+
+
+def sr_train(agent: DDPG, batches: list, reward_free: bool) -> list[dict[str, float]]:
+    out = []
+    for i, batch in enumerate(batches):
+        torch.manual_seed(200 + i)
+        out.append(agent.update(batch, 100 + i, reward_free))
+    return out
+
+
 @pytest.mark.parametrize(
-    ("agent", "sr", "message"),
+    "cfg_kw",
     [
-        ("icm", False, r"compile=true does not support agent=icm; valid choices: ddpg, rnd"),
-        ("rnd", True, r"compile=true does not support sr=on; valid choices: sr=off"),
+        {"mode": "query"},
+        {"mode": "query", "reuse_critic_reference": True},
+        {"mode": "nn", "requery": True},
+        {"mode": "noise"},
+        {"mode": "nn", "encoder": "mlp"},
+    ],
+    ids=["query", "reuse_critic_reference", "requery", "noise", "mlp_encoder"],
+)
+def test_an_sr_pretraining_step_matches_the_eager_update(cfg_kw):
+    eager, functional, replay = sr_twins(cfg_kw)
+    uncompiled(functional)
+    batches = [replay.sample(32) for _ in range(8)]
+    before = {k: v.clone() for k, v in state(eager).items()}
+    assert_metrics(sr_train(eager, batches, True), sr_train(functional, batches, True))
+    # An MLP key encoder's last bias adds the same score to every token: softmax ignores it, so
+    # its gradient is 0 up to rounding, and Adam turns that rounding into steps of ±lr.
+    zero_gradient = ("aggregator.k_enc.2.bias",) if cfg_kw.get("encoder") == "mlp" else ()
+    assert_same(eager, functional, skip=zero_gradient)
+    after = state(eager)  # the aggregators really learned, so the comparison could fail
+    for net in ("actor", "critic"):
+        if getattr(eager, net).aggregator is not None:
+            keys = [k for k in after if k.startswith(f"{net}.aggregator.")]
+            assert keys and all(not torch.equal(before[k], after[k]) for k in keys), net
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_an_sr_finetuning_step_matches_the_eager_update(freeze):
+    eager, functional, replay = sr_twins(
+        {"mode": "query", "freeze_critic_aggregator": freeze}, finetune_from=True
+    )
+    uncompiled(functional)
+    frozen = {k: v.clone() for k, v in functional.critic.aggregator.state_dict().items()}
+    batches = [replay.sample(32) for _ in range(8)]
+    assert_metrics(sr_train(eager, batches, False), sr_train(functional, batches, False))
+    assert_same(eager, functional)  # Adam's state included: none for frozen parameters
+    moved = [not torch.equal(v, functional.critic.aggregator.state_dict()[k])
+             for k, v in frozen.items()]  # fmt: skip
+    assert not any(moved) if freeze else all(moved)
+    target = functional.critic_target.aggregator.state_dict()
+    assert all(torch.equal(v, target[k]) for k, v in frozen.items()) == freeze
+
+
+@pytest.mark.parametrize(
+    ("agent", "message"),
+    [
+        ("icm", r"compile=true does not support agent=icm; valid choices: ddpg, rnd"),
+        ("aps", r"compile=true does not support agent=aps; valid choices: ddpg, rnd"),
     ],
 )
-def test_what_it_cannot_run_is_refused_in_one_line(agent, sr, message):
+def test_what_it_cannot_run_is_refused_in_one_line(agent, message):
     with pytest.raises(ConfigError, match=message) as info:
-        check_compile(agent, sr)
+        check_compile(agent)
     assert "\n" not in str(info.value)
 
 
-def test_a_run_with_compile_and_sr_is_refused_before_anything_is_written(tmp_path: Path, tiny):
-    with pytest.raises(ConfigError, match="compile=true does not support sr=on"):
-        pretrain(tmp_path, tiny, compile="true", sr="on")
+def test_a_run_with_compile_and_another_method_is_refused_before_anything_is_written(
+    tmp_path: Path, tiny
+):
+    cfg = compose_cfg("pretrain", ["agent=icm", "domain=point_mass_maze", "compile=true",
+                                   f"root_dir={tmp_path}", *tiny])  # fmt: skip
+    with pytest.raises(ConfigError, match="compile=true does not support agent=icm"):
+        Workspace(cfg, cfg.run_dir)
     assert not any(tmp_path.rglob("*.csv"))
 
 
@@ -151,6 +235,21 @@ def test_the_compiled_graph_matches_the_eager_update():
     compiled.compile_update()
     assert_metrics(train(eager, 5, False), train(compiled, 5, False))
     assert_same(eager, compiled)
+    eager, compiled, replay = sr_twins({"mode": "query"})
+    compiled.compile_update()
+    batches = [replay.sample(32) for _ in range(5)]
+    assert_metrics(sr_train(eager, batches, True), sr_train(compiled, batches, True))
+    assert_same(eager, compiled)
+
+
+@pytest.mark.slow
+def test_a_compiled_sr_pretraining_and_finetuning_run_end_to_end(tmp_path: Path, tiny):
+    ws = pretrain(tmp_path, [*tiny, *TINY_SR], compile="true", sr="on")
+    assert ws.agent.compiled is not None and ws.agent.extra is not None
+    run = finetune(tmp_path, [*tiny, *TINY_SR], compile="true", sr="on")
+    run.run()
+    assert run.agent.compiled is not None and (run.run_dir / "result.json").exists()
+    assert run.agent.critic_aggregator_frozen  # and the compiled step left it out
 
 
 @pytest.mark.slow

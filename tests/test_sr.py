@@ -10,7 +10,6 @@ trajectory tables, a hand-written attention, and states that encode their own gl
 from __future__ import annotations
 
 import copy
-
 import io
 import math
 from typing import Any

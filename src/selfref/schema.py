@@ -138,8 +138,8 @@ class CommonConfig:
     #: 'highest' = exact fp32 matmuls. 'medium' lets oneDNN (AMX/AVX512-BF16 CPUs) or CUDA use
     #: bf16 inputs with fp32 accumulation: ~1.4x faster updates, ~1e-2 relative matmul error.
     matmul_precision: str = one_of("highest", "highest", "high", "medium")
-    #: The update as one compiled graph (`selfref.agents.compiled`; agent=ddpg or rnd, sr=off):
-    #: the same step up to float rounding, faster on CPU, ≈1 min of compiling at the start.
+    #: The update as one compiled graph (`selfref.agents.compiled`; agent=ddpg or rnd, SR or
+    #: not): the same step up to float rounding, faster on CPU, seconds to a minute of compiling.
     compile: bool = False
     #: A resumable checkpoint (at an episode boundary) every so many frames; 0 = never.
     checkpoint_every_frames: int = at_least(0, 100_000)

@@ -17,8 +17,14 @@ the eager update. The optimisers' own state tensors are read and written in plac
 checkpoint is the same file in both modes and a run may resume in either. Compiling takes about
 a minute at a run's first update (pretraining and finetuning compile one graph each).
 
-Supported: `agent=ddpg` (finetuning) and `agent=rnd`, without Self-Reference; other methods
-(their updates are not written functionally yet) and `sr=on` are refused (`check_compile`).
+With Self-Reference the retrieved states are gathered (or searched again, `sr.requery`)
+outside the graph, as the eager update does before its critic step, and the networks' own
+`reference` code runs inside it on the step's parameters (`_Bound`), so the attention is the
+eager update's, folds included; a frozen critic aggregator (finetuning) stays out of the
+gradients and of Adam, as it does eagerly.
+
+Supported: `agent=ddpg` (finetuning) and `agent=rnd`, with or without Self-Reference; other
+methods (their updates are not written functionally yet) are refused (`check_compile`).
 """
 
 from __future__ import annotations
@@ -47,23 +53,41 @@ Nets = dict[str, Params]  # actor, critic, target (critic), predictor (RND)
 Opts = dict[str, Moments]  # actor, critic, predictor
 
 
-def check_compile(agent: str, sr: bool) -> None:
+def check_compile(agent: str) -> None:
     """Refuse, before anything is built, what `compile=true` cannot run."""
     if agent not in COMPILABLE:
         raise ConfigError(
             f"compile=true does not support agent={agent}; valid choices: "
             f"{', '.join(COMPILABLE)} (or compile=false)"
         )
-    if sr:
-        raise ConfigError(
-            "compile=true does not support sr=on; valid choices: sr=off (or compile=false)"
-        )
 
 
-def _params(module: nn.Module) -> Params:
+def _params(module: nn.Module, trainable: bool = True) -> Params:
     """The module's parameters as plain tensors sharing their storage: the compiled step writes
-    them in place."""
-    return {name: p.detach() for name, p in module.named_parameters()}
+    them in place. With `trainable`, only those that learn: frozen ones (a finetune's critic
+    aggregator) are left to the module, as constants, just as the eager optimiser never sees a
+    gradient for them."""
+    return {n: p.detach() for n, p in module.named_parameters() if p.requires_grad or not trainable}
+
+
+class _Bound(nn.Module):
+    """The agent's networks under one roof, so that `functional_call` can run any of their
+    methods (it runs only `forward`) on the step's parameters: `_call` below."""
+
+    def __init__(self, **modules: nn.Module) -> None:
+        super().__init__()
+        for name, module in modules.items():
+            self.add_module(name, module)
+
+    def forward(self, fn: Callable[..., object], *args: object) -> object:
+        return fn(*args)
+
+
+def _call(bound: _Bound, nets: Nets, fn: Callable[..., object], *args: object) -> object:
+    """`fn(*args)` with the networks named in `nets` (keys: `bound`'s module names) running on
+    those parameters."""
+    params = {f"{net}.{k}": v for net, p in nets.items() for k, v in p.items()}
+    return functional_call(bound, params, (fn, *args))
 
 
 def _moments(opt: torch.optim.Optimizer) -> Moments:
@@ -71,7 +95,8 @@ def _moments(opt: torch.optim.Optimizer) -> Moments:
     when it has none yet (so either mode can take over from the other)."""
     (group,) = opt.param_groups
     fused = bool(group.get("fused"))
-    for p in group["params"]:
+    params = [p for p in group["params"] if p.requires_grad]  # aligned with `_params`
+    for p in params:
         if not opt.state[p]:
             step_device = p.device if fused else torch.device("cpu")
             opt.state[p] = {
@@ -79,7 +104,7 @@ def _moments(opt: torch.optim.Optimizer) -> Moments:
                 "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
                 "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
             }
-    states = [opt.state[p] for p in group["params"]]
+    states = [opt.state[p] for p in params]
     return (
         [s["exp_avg"] for s in states],
         [s["exp_avg_sq"] for s in states],
@@ -131,9 +156,10 @@ class CompiledUpdate:
     ) -> None:
         """`compiler` turns each step function into what is called (default: torch.compile with
         fullgraph=True; the tests pass the identity, to check the function itself quickly)."""
-        check_compile(agent.name, agent.extra is not None)
+        check_compile(agent.name)
         self.agent = agent
         self.rnd: RND | None = agent.method  # type: ignore[assignment]
+        self.bound = _Bound(actor=agent.actor, critic=agent.critic, target=agent.critic_target)
         compile_ = compiler or (lambda f: torch.compile(f, fullgraph=True))
         self._pretrain = compile_(self._pretrain_step)
         self._finetune = compile_(self._finetune_step)
@@ -142,17 +168,21 @@ class CompiledUpdate:
     def __call__(self, batch: Batch, step: int, reward_free: bool) -> dict[str, float]:
         agent = self.agent
         std = torch.tensor(agent.stddev(step), device=agent.device)
-        # drawn here, in the order the eager update draws them: the target's, then the actor's
+        # drawn here, in the order the eager update draws them: SR's inputs (the `noise`
+        # ablation's vectors, `sr.requery`'s query samples), the target's noise, the actor's
+        refs = next_refs = None
+        if agent.extra is not None:
+            refs, next_refs = agent.extra.batch_inputs(batch)
         target_noise = torch.randn_like(batch.action)
         actor_noise = torch.randn_like(batch.action)
         nets: Nets = {
             "actor": _params(agent.actor),
             "critic": _params(agent.critic),
-            "target": _params(agent.critic_target),
+            "target": _params(agent.critic_target, trainable=False),
         }
         moments: Opts = {"actor": _moments(agent.actor_opt), "critic": _moments(agent.critic_opt)}
         tensors = (batch.obs, batch.action, batch.reward, batch.discount, batch.next_obs,
-                   target_noise, actor_noise, std)  # fmt: skip
+                   target_noise, actor_noise, std, refs, next_refs)  # fmt: skip
         if reward_free:
             if self.rnd is None:
                 raise ConfigError("agent=ddpg has no intrinsic reward and cannot pretrain")
@@ -168,17 +198,19 @@ class CompiledUpdate:
     # ----------------------------------------------------------------------------- the steps
     def _pretrain_step(self, nets: Nets, moments: Opts, obs: Tensor, action: Tensor,
                        reward: Tensor, discount: Tensor, next_obs: Tensor, target_noise: Tensor,
-                       actor_noise: Tensor, std: Tensor) -> Tensor:  # fmt: skip
+                       actor_noise: Tensor, std: Tensor, refs: Tensor | None,
+                       next_refs: Tensor | None) -> Tensor:  # fmt: skip
         reward, rnd_metrics = self._rnd_step(nets, moments, obs)
         backbone = self._backbone_step(nets, moments, obs, action, reward, discount, next_obs,
-                                       target_noise, actor_noise, std)  # fmt: skip
+                                       target_noise, actor_noise, std, refs, next_refs)  # fmt: skip
         return torch.cat([rnd_metrics, reward.mean().view(1), backbone])
 
     def _finetune_step(self, nets: Nets, moments: Opts, obs: Tensor, action: Tensor,
                        reward: Tensor, discount: Tensor, next_obs: Tensor, target_noise: Tensor,
-                       actor_noise: Tensor, std: Tensor) -> Tensor:  # fmt: skip
+                       actor_noise: Tensor, std: Tensor, refs: Tensor | None,
+                       next_refs: Tensor | None) -> Tensor:  # fmt: skip
         backbone = self._backbone_step(nets, moments, obs, action, reward, discount, next_obs,
-                                       target_noise, actor_noise, std)  # fmt: skip
+                                       target_noise, actor_noise, std, refs, next_refs)  # fmt: skip
         return torch.cat([reward.mean().view(1), backbone])
 
     def _rnd_step(self, nets: Nets, moments: Opts, obs: Tensor) -> tuple[Tensor, Tensor]:
@@ -218,35 +250,62 @@ class CompiledUpdate:
 
     def _backbone_step(self, nets: Nets, moments: Opts, obs: Tensor, action: Tensor,
                        reward: Tensor, discount: Tensor, next_obs: Tensor, target_noise: Tensor,
-                       actor_noise: Tensor, std: Tensor) -> Tensor:  # fmt: skip
-        """`DDPG.update_critic`, `update_actor` and the soft update; returns their metrics."""
-        agent = self.agent
+                       actor_noise: Tensor, std: Tensor, refs: Tensor | None,
+                       next_refs: Tensor | None) -> Tensor:  # fmt: skip
+        """`DDPG.update_critic`, `update_actor` and the soft update; returns their metrics.
+        With SR (`refs`), each network's reference term as the eager update computes it."""
+        agent, bound = self.agent, self.bound
         clip = agent.stddev_clip
         with torch.no_grad():
-            next_mu = functional_call(agent.actor, nets["actor"], (next_obs,))
+            actor_term = target_term = None
+            if next_refs is not None:
+                actor_term, target_term = _call(
+                    bound, {"actor": nets["actor"], "target": nets["target"]},
+                    agent.next_reference_terms, next_obs, None, next_refs,
+                )  # type: ignore[misc]  # fmt: skip
+            next_mu = functional_call(agent.actor, nets["actor"], (next_obs,),
+                                      {"ref_term": actor_term})  # fmt: skip
             next_action = (next_mu + _clipped(target_noise, std, clip)).clamp(-1.0, 1.0)
-            target_q = functional_call(agent.critic_target, nets["target"], (next_obs, next_action))
+            target_q = functional_call(agent.critic_target, nets["target"], (next_obs, next_action),
+                                       {"ref_term": target_term})  # fmt: skip
             target_q = target_q.min(dim=0).values
             target = reward + discount * target_q
 
-        def critic_loss(p: Params) -> tuple[Tensor, Tensor]:
-            q = functional_call(agent.critic, p, (obs, action))
-            return F.mse_loss(q, target.unsqueeze(0).expand_as(q)) * q.shape[0], q
+        def critic_reference(p: Params) -> Tensor | None:
+            if refs is None:
+                return None
+            return _call(bound, {"critic": p}, agent.critic.reference, obs, None, refs)  # type: ignore[return-value]
 
-        grads, (loss_c, q) = grad_and_value(critic_loss, has_aux=True)(nets["critic"])
+        def critic_loss(p: Params) -> tuple[Tensor, tuple[Tensor, ...]]:
+            ref_term = critic_reference(p)
+            q = functional_call(agent.critic, p, (obs, action), {"ref_term": ref_term})
+            loss = F.mse_loss(q, target.unsqueeze(0).expand_as(q)) * q.shape[0]
+            return loss, (q,) if ref_term is None else (q, ref_term.detach())  # aux: tensors only
+
+        grads, (loss_c, aux) = grad_and_value(critic_loss, has_aux=True)(nets["critic"])
+        q, critic_term = aux[0], aux[1] if len(aux) > 1 else None
         adam_(nets["critic"], grads, moments["critic"], _hyper(agent.critic_opt))
         critic = {k: v.detach() for k, v in nets["critic"].items()}  # the stepped critic
+        # The critic's u for the actor's step: the one the critic step computed (before its
+        # optimiser step, `sr.reuse_critic_reference`) or, as by default, the stepped critic's.
+        reuse = agent.extra is not None and agent.extra.reuse_critic_term
+        if not reuse:
+            with torch.no_grad():
+                critic_term = critic_reference(critic)
 
         def actor_loss(p: Params) -> Tensor:
-            a = functional_call(agent.actor, p, (obs,)) + _clipped(actor_noise, std, clip)
+            a = functional_call(agent.actor, p, (obs, None, refs))
+            a = a + _clipped(actor_noise, std, clip)
             a = a - a.detach() + a.detach().clamp(-1.0, 1.0)  # straight through, as noisy_action
-            return -functional_call(agent.critic, critic, (obs, a)).min(dim=0).values.mean()
+            q = functional_call(agent.critic, critic, (obs, a), {"ref_term": critic_term})
+            return -q.min(dim=0).values.mean()
 
         grads, loss_a = grad_and_value(actor_loss)(nets["actor"])
         adam_(nets["actor"], grads, moments["actor"], _hyper(agent.actor_opt))
+        # (a frozen critic aggregator's target equals it: leaving it out of the lerp is exact)
         with torch.no_grad():
             torch._foreach_lerp_(
-                list(nets["target"].values()), list(nets["critic"].values()),
+                [nets["target"][k] for k in nets["critic"]], list(nets["critic"].values()),
                 agent.critic_target_tau,
             )  # fmt: skip
         return torch.stack([loss_c.detach(), q[0].mean().detach(), target_q.mean(),

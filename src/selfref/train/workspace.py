@@ -147,7 +147,7 @@ class Workspace:
         self.sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
         self.compile = bool(cfg.get("compile", False))  # an older config.yaml has no key
         if self.compile:
-            check_compile(self.agent_name, self.sr_cfg.enabled)
+            check_compile(self.agent_name)
         #: The name runs and snapshots are filed under: the agent, plus SR and its mode.
         self.run_name = self.agent_name + self.sr_cfg.tag
         self.snapshot: dict[str, Any] | None = None
