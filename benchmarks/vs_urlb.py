@@ -570,8 +570,8 @@ def summarize(runs: list[dict[str, Any]], domains: list[str], rounds: int) -> di
     names = [v for v in VARIANTS if any(r["variant"] == v for r in runs)]
     print(
         f"\n{'round':>5} {'domain':<10}"
-        + "".join(f"{VARIANTS[v]:>16}" for v in names)
-        + "".join(f"{VARIANTS[v] + '/URLB':>22}" for v in names if v != "urlb")
+        + "".join(f"{VARIANTS[v]:>20}" for v in names)
+        + "".join(f"{VARIANTS[v] + '/URLB':>26}" for v in names if v != "urlb")
     )
     out: dict[str, Any] = {}
     for domain in domains:
@@ -585,8 +585,8 @@ def summarize(runs: list[dict[str, Any]], domains: list[str], rounds: int) -> di
         for label, row in [*((str(i + 1), r) for i, r in enumerate(per_round)), ("med", med)]:
             print(
                 f"{label:>5} {domain:<10}"
-                + "".join(f"{row[v]:16.1f}" for v in names)
-                + "".join(f"{row[k]:21.2f}x" for k in row if "/" in k)
+                + "".join(f"{row[v]:20.1f}" for v in names)
+                + "".join(f"{row[k]:25.2f}x" for k in row if "/" in k)
             )
         out[domain] = {"per_round": per_round, "median": med}
     return out
