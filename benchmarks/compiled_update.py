@@ -3,6 +3,7 @@
     python benchmarks/compiled_update.py                          # walker and quadruped, ~5 min
     python benchmarks/compiled_update.py --domains walker --rounds 7 --cpp-wrapper
     python benchmarks/compiled_update.py --mode max-autotune-no-cudagraphs
+    python benchmarks/compiled_update.py --sr [--inductor-threads -1]   # RND + SR
 
 Two RND agents at the paper's settings (hidden 256, batch 512) from the same seed, one with
 `DDPG.compile_update()` (selfref.agents.compiled); one update of each on the same batch and
@@ -19,6 +20,7 @@ implementation of the same update can take less. Run it on an idle machine.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import platform
 import statistics
@@ -29,10 +31,10 @@ from typing import Any
 
 import torch
 import torch._inductor.config as inductor_config
-from sr_overhead import OBS_DIM, rnd_update_setup
+from sr_overhead import OBS_DIM, rnd_update_setup, sr_update_setup
 from torch.utils.flop_counter import FlopCounterMode
 
-from selfref.agents.compiled import CompiledUpdate
+from selfref.agents.compiled import CompiledUpdate, inductor_options
 from selfref.utils import flush_denormals, keep_freed_memory
 
 STEP = 10_000  # past the seed frames: the schedule's stddev is DDPG["stddev_schedule"]
@@ -49,25 +51,39 @@ def best_gflops(size: int = 2048, repeats: int = 20) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
-def update_gflop(domain: str) -> float:
-    agent, batch = rnd_update_setup(domain)
+def setup(domain: str, sr: bool) -> tuple[Any, Any]:
+    """An RND agent and a batch of 512; with SR, its memory at the paper's 100k window and a
+    batch of stored key ids (`sr_overhead.sr_update_setup`)."""
+    if not sr:
+        return rnd_update_setup(domain)
+    agent, replay = sr_update_setup(domain)
+    return agent, replay.sample(512)
+
+
+def update_gflop(domain: str, sr: bool) -> float:
+    agent, batch = setup(domain, sr)
     with FlopCounterMode(display=False) as counter:
         agent.update(batch, STEP, reward_free=True)
     return counter.get_total_flops() / 1e9
 
 
 def same_step(
-    domain: str, mode: str | None
+    domain: str, sr: bool, mode: str | None, threads: int | None
 ) -> tuple[float, float, float, Callable[[], Any], Callable[[], Any]]:
     """The largest parameter difference after one update, eager vs compiled, the share of
     entries that differ by more than 1e-6, the learning rate; and the two updates (timed next,
     so the graph compiles once)."""
-    eager, batch = rnd_update_setup(domain)
-    compiled, _ = rnd_update_setup(domain)
+    eager, batch = setup(domain, sr)
+    compiled = copy.deepcopy(eager)
     compiled.compile_update()
-    if mode is not None:  # another inductor mode than compile=true's default
+    if mode is not None or threads is not None:  # other than compile=true's default
+        options = {
+            **inductor_options(sr),
+            **({} if threads is None else {"cpp.threads": threads}),
+        }
         compiled.compiled = CompiledUpdate(
-            compiled, compiler=lambda f: torch.compile(f, fullgraph=True, mode=mode)
+            compiled,
+            compiler=lambda f: torch.compile(f, fullgraph=True, mode=mode, options=options),
         )
     torch.manual_seed(1)
     eager.update(batch, STEP, reward_free=True)
@@ -89,9 +105,11 @@ def same_step(
     )
 
 
-def measure(domain: str, rounds: int, updates: int, mode: str | None) -> dict[str, Any]:
+def measure(
+    domain: str, sr: bool, rounds: int, updates: int, mode: str | None, threads: int | None
+) -> dict[str, Any]:
     t0 = time.perf_counter()
-    gap, share, lr, eager, compiled = same_step(domain, mode)
+    gap, share, lr, eager, compiled = same_step(domain, sr, mode, threads)
     compile_s = time.perf_counter() - t0
     if share > 1e-4 or gap > 2.01 * lr:
         raise SystemExit(
@@ -109,7 +127,7 @@ def measure(domain: str, rounds: int, updates: int, mode: str | None) -> dict[st
             for _ in range(updates):
                 call()
             blocks[name].append((time.perf_counter() - t) / updates * 1e3)
-    gflop, peak = update_gflop(domain), best_gflops()
+    gflop, peak = update_gflop(domain, sr), best_gflops()
     return {
         "max_param_gap_after_one_update": gap,
         "share_over_1e-6_after_one_update": share,
@@ -134,6 +152,12 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=20, help="updates a block")
     parser.add_argument("--cpp-wrapper", action="store_true", help="inductor's C++ wrapper")
     parser.add_argument("--mode", help="an inductor mode, e.g. max-autotune-no-cudagraphs")
+    parser.add_argument(
+        "--inductor-threads",
+        type=int,
+        help="inductor's own kernels' threads (compile=true: all without SR, 1 with; -1: all)",
+    )
+    parser.add_argument("--sr", action="store_true", help="RND + SR (100k window) instead")
     parser.add_argument("--out", type=Path, help="write the figures as JSON")
     args = parser.parse_args()
     flush_denormals()
@@ -143,10 +167,13 @@ def main() -> None:
     out: dict[str, Any] = {
         "meta": {"machine": platform.machine(), "threads": args.threads,
                  "torch": torch.__version__, "cpp_wrapper": args.cpp_wrapper, "mode": args.mode,
+                 "inductor_threads": args.inductor_threads, "sr": args.sr,
                  "date": time.strftime("%Y-%m-%d")},
     }  # fmt: skip
     for domain in args.domains:
-        r = out[domain] = measure(domain, args.rounds, args.updates, args.mode)
+        r = out[domain] = measure(
+            domain, args.sr, args.rounds, args.updates, args.mode, args.inductor_threads
+        )
         print(f"{domain}, {args.threads} threads: eager {r['eager_ms']:.1f} ms, compiled "
               f"{r['compiled_ms']:.1f} ms an update (compiled/eager "
               f"{r['compiled_over_eager']:.2f}, the median of the rounds' ratios; "

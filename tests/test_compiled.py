@@ -243,11 +243,9 @@ def test_the_compiled_graph_matches_the_eager_update():
 
 
 @pytest.mark.slow
-def test_a_compiled_sr_pretraining_and_finetuning_run_end_to_end(tmp_path: Path, tiny, capsys):
+def test_a_compiled_sr_pretraining_and_finetuning_run_end_to_end(tmp_path: Path, tiny):
     ws = pretrain(tmp_path, [*tiny, *TINY_SR], compile="true", sr="on")
     assert ws.agent.compiled is not None and ws.agent.extra is not None
-    note = "compile=true with sr=on is slower than the eager update on CPU"
-    assert note in capsys.readouterr().out
     run = finetune(tmp_path, [*tiny, *TINY_SR], compile="true", sr="on")
     run.run()
     assert run.agent.compiled is not None and (run.run_dir / "result.json").exists()

@@ -47,6 +47,16 @@ if TYPE_CHECKING:
 #: The agents whose update `compile=true` can run.
 COMPILABLE = ("ddpg", "rnd")
 
+
+def inductor_options(sr: bool) -> dict[str, int]:
+    """With SR, inductor's own CPU kernels run on one thread: the attention puts many small
+    generated loops between MKL's multi-threaded products, and their OpenMP pool fights MKL's for
+    the cores (an SR update on 2 cores: 63 ms with inductor's threads, 38.5 ms with one, eager
+    42 ms). Without SR the loops are few and large, and inductor's threads pay (RND: 0.79–0.81
+    of eager with them, 0.93–1.03 with one). `benchmarks/compiled_update.py [--sr]`."""
+    return {"cpp.threads": 1} if sr else {}
+
+
 Params = dict[str, Tensor]
 Moments = tuple[list[Tensor], list[Tensor], list[Tensor]]  # exp_avg, exp_avg_sq, step
 Nets = dict[str, Params]  # actor, critic, target (critic), predictor (RND)
@@ -160,7 +170,8 @@ class CompiledUpdate:
         self.agent = agent
         self.rnd: RND | None = agent.method  # type: ignore[assignment]
         self.bound = _Bound(actor=agent.actor, critic=agent.critic, target=agent.critic_target)
-        compile_ = compiler or (lambda f: torch.compile(f, fullgraph=True))
+        options = inductor_options(agent.extra is not None)
+        compile_ = compiler or (lambda f: torch.compile(f, fullgraph=True, options=options))
         self._pretrain = compile_(self._pretrain_step)
         self._finetune = compile_(self._finetune_step)
 

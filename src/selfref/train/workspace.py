@@ -249,13 +249,6 @@ class Workspace:
                 ) from None
         if self.compile:  # after the snapshot's weights are in: nothing is read from them
             self.agent.compile_update()
-            if self.sr is not None and self.agent.device.type == "cpu":
-                print(
-                    f"{self.tag} note: compile=true with sr=on is slower than the eager update "
-                    "on CPU today (0.6-0.7x FPS, benchmarks/results/vs_urlb_sr_compile.json); "
-                    "compile=false is faster",
-                    flush=True,
-                )
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}
         if self.agent.skill_dim:
             extra_specs["skill"] = ((self.agent.skill_dim,), np.float32)
