@@ -9,6 +9,7 @@ wandb_project: selfref
 save_video: false
 torch_threads: 1
 matmul_precision: highest
+compile: false
 checkpoint_every_frames: 10000
 keep_checkpoint: true
 replay:
