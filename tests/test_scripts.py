@@ -6,10 +6,12 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import shutil
 import subprocess
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 from helpers import load_script
@@ -435,3 +437,77 @@ def test_efficiency_verdicts_refuse_bad_input_in_one_line(tmp_path, capsys):
     assert verdicts.main([str(tmp_path / "runs"), "--normaliser", str(twice)]) == 2
     err = capsys.readouterr().err.strip()
     assert "two rows for RND + SR on quadruped_run seed 1" in err and "\n" not in err
+
+
+def _grid_runs(root: Path) -> dict[str, Any]:
+    """The grid's kinds of run as `sweep.Run`s under `root`, keyed by a short name; the SR
+    pretraining seed 0 has written its snapshot, seed 1's is not there yet (its run writes it)."""
+    from selfref.sweep import Run
+
+    snap = {
+        s: root / f"pretrain/quadruped/rnd_sr/seed{s}/snapshots/snapshot_100000.pt" for s in (0, 1)
+    }
+    snap[0].parent.mkdir(parents=True)
+    snap[0].write_text("x")
+
+    def run(path: str, snapshot: Path | None = None, produces: tuple[Path, ...] = ()) -> Run:
+        phase = path.split("/")[0]
+        return Run("s", phase, (), root / path, root, snapshot=snapshot, produces=produces)
+
+    return {
+        "rnd_pre": run("pretrain/quadruped/rnd/seed0"),
+        "sr_pre1": run("pretrain/quadruped/rnd_sr/seed1", produces=(snap[1],)),
+        "sr_pre2": run("pretrain/quadruped/rnd_sr/seed2"),
+        "sr_ft0": run("finetune/quadruped_walk/rnd_sr/pt100000/seed0", snapshot=snap[0]),
+        "sr_ft1": run("finetune/quadruped_walk/rnd_sr/pt100000/seed1", snapshot=snap[1]),
+        "rnd_ft": run("finetune/quadruped_walk/rnd/pt100000/seed0", snapshot=root / "gone.pt"),
+        "ddpg_walk2": run("finetune/quadruped_walk/ddpg/pt0/seed2"),
+        "ddpg_run2": run("finetune/quadruped_run/ddpg/pt0/seed2"),
+        "ddpg_sr0": run("finetune/quadruped_walk/ddpg_sr/pt0/seed0"),
+    }
+
+
+def test_grid_queue_picks_by_kind_then_seed_and_waits_for_snapshots(tmp_path):
+    q = load_script("grid_queue")
+    runs = _grid_runs(tmp_path)
+    todo = list(runs.values())
+    producers = {os.path.abspath(p): r for r in todo if r.phase == "pretrain" for p in r.produces}
+    kinds = {name: q.kind(r) for name, r in runs.items()}
+    assert kinds == {
+        "rnd_pre": None,
+        "sr_pre1": "rndsr_pre",
+        "sr_pre2": "rndsr_pre",
+        "sr_ft0": "rndsr_ft",
+        "sr_ft1": "rndsr_ft",
+        "rnd_ft": None,
+        "ddpg_walk2": "ddpg0k",
+        "ddpg_run2": "ddpg0k",
+        "ddpg_sr0": "ddpgsr0k",
+    }
+
+    def pick(order, running=(), failed=None, now=1000.0):
+        run = q.pick(todo, producers, {runs[n].key for n in running}, order, failed or {}, now)
+        return next(n for n, r in runs.items() if r is run) if run is not None else None
+
+    # quadruped_run sorts before quadruped_walk at the same seed
+    assert pick(["ddpg0k", "rndsr_pre"]) == "ddpg_run2"
+    assert pick(["ddpg0k"], running=["ddpg_run2"]) == "ddpg_walk2"
+    assert pick(["rndsr_pre"]) == "sr_pre1"
+    # one pretraining at a time
+    assert pick(["rndsr_pre", "ddpgsr0k"], running=["sr_pre1"]) == "ddpg_sr0"
+    # seed 0's snapshot exists; seed 1's is neither there nor free of its producer
+    assert pick(["rndsr_ft"]) == "sr_ft0"
+    assert pick(["rndsr_ft"], running=["sr_ft0"]) is None
+    # a failed run waits a minute before it is tried again
+    failed = {runs["sr_ft0"].key: 990.0}
+    assert pick(["rndsr_ft"], failed=failed) is None
+    assert pick(["rndsr_ft"], failed=failed, now=1051.0) == "sr_ft0"
+
+
+def test_grid_queue_refuses_an_unknown_kind_in_its_order_file(tmp_path):
+    q = load_script("grid_queue")
+    (tmp_path / "workers").write_text("1\n")
+    assert q.read_control(tmp_path) == (False, 1, q.DEFAULT_ORDER)
+    (tmp_path / "order").write_text("ddpg0k rnd_sr\n")
+    with pytest.raises(ValueError, match="unknown kind 'rnd_sr'; valid: rndsr_pre"):
+        q.read_control(tmp_path)
