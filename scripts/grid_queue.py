@@ -69,25 +69,24 @@ def pick(
 ) -> sweep.Run | None:
     """The next run to start: the first kind of `order`, the lowest seed, then the directory;
     None when nothing may start now. `running` and `failed_at` are keyed by `Run.key`."""
-    pretraining = any(key in running for key in (r.key for r in todo if r.phase == "pretrain"))
-    best: tuple[int, int, str] | None = None
-    chosen = None
-    for run in todo:
+    pretraining = any(r.key in running for r in todo if r.phase == "pretrain")
+
+    def startable(run: sweep.Run) -> bool:
         k = kind(run)
         if k is None or k not in order or run.key in running:
-            continue
+            return False
         if now - failed_at.get(run.key, -RETRY_S) < RETRY_S:
-            continue
+            return False
         if run.phase == "pretrain" and pretraining:
-            continue
-        if run.snapshot is not None and (
-            not run.snapshot.exists() or os.path.abspath(run.snapshot) in producers
-        ):
-            continue
-        rank = (order.index(k), _seed(run), str(run.run_dir))
-        if best is None or rank < best:
-            best, chosen = rank, run
-    return chosen
+            return False
+        return run.snapshot is None or (
+            run.snapshot.exists() and os.path.abspath(run.snapshot) not in producers
+        )
+
+    def rank(run: sweep.Run) -> tuple[int, int, str]:
+        return order.index(kind(run)), _seed(run), str(run.run_dir)  # type: ignore[arg-type]
+
+    return min(filter(startable, todo), key=rank, default=None)
 
 
 def read_control(control: Path) -> tuple[bool, int, tuple[str, ...]]:
