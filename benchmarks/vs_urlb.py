@@ -9,7 +9,8 @@ A third variant is selfref's RND + Self-Reference (`sr=on`), also against URLB's
 reference memory holds only this short run's states (train_speed.py --sr on times it at 100k).
 `rnd_compiled` and `rnd_sr_compiled` are selfref's RND and RND + SR with `compile=true` (the
 update as one compiled graph; it compiles during the warm-up episode, which the FPS leaves
-out). They are not in the default list.
+out). The `*_onednn*` variants are the same with `cpu_matmul=onednn` (the networks' products
+through oneDNN, `selfref.agents.onednn`). None of these is in the default list.
 
     git clone https://github.com/rll-research/url_benchmark /tmp/url_benchmark
     .venv/bin/python benchmarks/vs_urlb.py --urlb /tmp/url_benchmark      # 2 rounds, ~40 min
@@ -55,6 +56,10 @@ VARIANTS = {
     "rnd_compiled": "selfref RND cmp",  # compile=true: the update as one graph
     "rnd_sr": "selfref RND+SR",
     "rnd_sr_compiled": "selfref RND+SR cmp",  # sr=on compile=true
+    "rnd_onednn": "selfref RND dnnl",  # cpu_matmul=onednn: the products through oneDNN
+    "rnd_onednn_compiled": "selfref RND dnnl cmp",
+    "rnd_sr_onednn": "selfref RND+SR dnnl",
+    "rnd_sr_onednn_compiled": "selfref RND+SR dnnl cmp",
 }
 URLB_FILES = ("pretrain.py", "pretrain.yaml", "replay_buffer.py", "agent/rnd.py", "agent/ddpg.py")
 CLONE_HINT = "get it with: git clone https://github.com/rll-research/url_benchmark DIR"
@@ -329,6 +334,7 @@ def command(variant: str, domain: str, run_dir: Path, setup: Setup) -> list[str]
         f"domain={domain}",
         f"sr={'on' if variant.startswith('rnd_sr') else 'off'}",
         f"compile={'true' if variant.endswith('_compiled') else 'false'}",
+        f"cpu_matmul={'onednn' if '_onednn' in variant else 'blas'}",
         "ddpg.hidden_dim=256",
         "ddpg.batch_size=512",
         "replay.nstep=3",

@@ -141,6 +141,10 @@ class CommonConfig:
     #: The update as one compiled graph (`selfref.agents.compiled`; agent=ddpg or rnd, SR or
     #: not): the same step up to float rounding, faster on CPU, seconds to a minute of compiling.
     compile: bool = False
+    #: Where the networks' fp32 products run on a CPU: blas (PyTorch's own: MKL) or onednn
+    #: (`selfref.agents.onednn`: AVX-512 kernels on AMD CPUs, where MKL runs generic ones; the
+    #: same products up to float rounding). CUDA tensors are left to cuBLAS either way.
+    cpu_matmul: str = one_of("blas", "blas", "onednn")
     #: A resumable checkpoint (at an episode boundary) every so many frames; 0 = never.
     checkpoint_every_frames: int = at_least(0, 100_000)
     keep_checkpoint: bool = False  # false: delete it once the run has finished

@@ -30,7 +30,7 @@ methods (their updates are not written functionally yet) are refused (`check_com
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -48,13 +48,20 @@ if TYPE_CHECKING:
 COMPILABLE = ("ddpg", "rnd")
 
 
-def inductor_options(sr: bool) -> dict[str, int]:
+def inductor_options(sr: bool, onednn: bool = False) -> dict[str, Any]:
     """With SR, inductor's own CPU kernels run on one thread: the attention puts many small
     generated loops between MKL's multi-threaded products, and their OpenMP pool fights MKL's for
     the cores (an SR update on 2 cores: 63 ms with inductor's threads, 38.5 ms with one, eager
     42 ms). Without SR the loops are few and large, and inductor's threads pay (RND: 0.79–0.81
-    of eager with them, 0.93–1.03 with one). `benchmarks/compiled_update.py [--sr]`."""
-    return {"cpp.threads": 1} if sr else {}
+    of eager with them, 0.93–1.03 with one). `benchmarks/compiled_update.py [--sr]`.
+    With `onednn` (`cpu_matmul=onednn`), the graph's products go to oneDNN
+    (`selfref.agents.onednn.RouteProducts`)."""
+    options: dict[str, Any] = {"cpp.threads": 1} if sr else {}
+    if onednn:
+        from selfref.agents.onednn import RouteProducts
+
+        options["post_grad_custom_post_pass"] = RouteProducts()
+    return options
 
 
 Params = dict[str, Tensor]
@@ -170,7 +177,7 @@ class CompiledUpdate:
         self.agent = agent
         self.rnd: RND | None = agent.method  # type: ignore[assignment]
         self.bound = _Bound(actor=agent.actor, critic=agent.critic, target=agent.critic_target)
-        options = inductor_options(agent.extra is not None)
+        options = inductor_options(agent.extra is not None, agent.onednn)
         compile_ = compiler or (lambda f: torch.compile(f, fullgraph=True, options=options))
         self._pretrain = compile_(self._pretrain_step)
         self._finetune = compile_(self._finetune_step)

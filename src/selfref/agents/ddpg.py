@@ -242,6 +242,7 @@ class DDPG:
         self.actor_opt = make_adam(self.actor.parameters(), lr)
         self.critic_opt = make_adam(self.critic.parameters(), lr)
         self.compiled: CompiledUpdate | None = None  # `compile_update`
+        self.onednn = False  # `use_onednn`
 
     def compile_update(self) -> None:
         """Run `update` as one compiled graph from now on (`compile=true`,
@@ -249,6 +250,16 @@ class DDPG:
         from selfref.agents.compiled import CompiledUpdate
 
         self.compiled = CompiledUpdate(self)
+
+    def use_onednn(self) -> None:
+        """Run the networks' fp32 CPU products through oneDNN from now on (`cpu_matmul=onednn`,
+        `selfref.agents.onednn`): the same update up to float rounding, faster on AMD CPUs."""
+        from selfref.agents.onednn import use_onednn
+
+        if self.compiled is not None:
+            raise RuntimeError("use_onednn() before compile_update(): the graph is built then")
+        use_onednn(self.actor, self.critic, self.critic_target, self.method)
+        self.onednn = True
 
     def _extra_module(self) -> ExtraModule | None:
         """A network's own module of the add-on, reading [obs, skill]."""

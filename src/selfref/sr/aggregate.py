@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from selfref.agents.extra import ExtraModule
+from selfref.agents.onednn import addmm
 from selfref.schema import SR_ENCODERS
 
 ENCODERS = SR_ENCODERS
@@ -87,13 +88,15 @@ class Aggregator(ExtraModule):
             raise ValueError(f"unknown sr.encoder {encoder!r}; valid choices: linear, mlp")
         self.time = nn.Parameter(torch.randn(traj_len, ref_dim) * 0.02)
         self.out: nn.Module = nn.Linear(ref_dim, ref_dim) if out_proj else nn.Identity()
+        #: Its own products through oneDNN (`cpu_matmul=onednn`, set by `use_onednn`).
+        self.onednn = False
 
     def forward(self, x: Tensor, refs: Tensor) -> Tensor:
         """x: (B, in_dim) attention-query input; refs: (B, k·D, obs_dim) retrieved states, each
         key's D states in time order → u: (B, U)."""
         if self.encoder == "linear":
             query, query_bias = self._query_fold()
-            return self._u(mix(x, refs, query, query_bias, self.traj_len))
+            return self._u(mix(x, refs, query, query_bias, self.traj_len, self.onednn))
         return self.out(self.token_attention(x, refs))
 
     def _u(self, z: Tensor) -> Tensor:
@@ -142,7 +145,8 @@ class Aggregator(ExtraModule):
         bias: Tensor = self.v_enc.bias  # type: ignore[assignment]
         if isinstance(self.out, nn.Linear):
             wo = self.out.weight.T.reshape(h, dh, self.ref_dim)  # W_oᵀ's rows per head
-            value = (blocks @ wo).flatten(0, 1) @ weight  # (H·(obs + D), out)
+            per_head = (blocks @ wo).flatten(0, 1)
+            value = addmm(None, per_head, weight, self.onednn)  # (H·(obs + D), out)
             value_bias = (bias @ self.out.weight.T + self.out.bias) @ weight
         else:
             value = (blocks @ weight.view(h, dh, -1)).flatten(0, 1)
@@ -166,11 +170,13 @@ class Aggregator(ExtraModule):
         return u.reshape(b, self.ref_dim)
 
 
-def mix(x: Tensor, refs: Tensor, query: Tensor, query_bias: Tensor, traj_len: int) -> Tensor:
+def mix(
+    x: Tensor, refs: Tensor, query: Tensor, query_bias: Tensor, traj_len: int, onednn: bool = False
+) -> Tensor:
     """The attention itself, for G heads (of one aggregator or several side by side): per head
     [Σ_j α_j s_j, β] with β the attention mass of each step index, (B, G, obs + D)."""
     b, n, obs = refs.shape
-    qk = torch.addmm(query_bias, x, query).view(b, -1, obs + traj_len)  # (B, G, obs + D)
+    qk = addmm(query_bias, x, query, onednn).view(b, -1, obs + traj_len)  # (B, G, obs + D)
     g = qk.shape[1]
     scores = torch.bmm(qk[..., :obs], refs.transpose(1, 2)).view(b, g, -1, traj_len)
     alpha = torch.softmax((scores + qk[..., None, obs:]).view(b, g, n), dim=-1)
@@ -191,7 +197,7 @@ def project_many(
         if agg.encoder == "linear":
             linear.append(i)
         else:  # token by token
-            out[i] = agg(x, refs) @ weight
+            out[i] = addmm(None, agg(x, refs), weight, agg.onednn)
     if not linear:
         return out  # type: ignore[return-value]
     aggs = [consumers[i][0] for i in linear]
@@ -208,13 +214,14 @@ def project_many(
     ]
     query = torch.cat([q for q, _ in qf], dim=1)
     query_bias = torch.cat([c for _, c in qf])
-    z = mix(x, refs, query, query_bias, aggs[0].traj_len)  # (B, Σ heads, obs + D)
+    onednn = aggs[0].onednn
+    z = mix(x, refs, query, query_bias, aggs[0].traj_len, onednn)  # (B, Σ heads, obs + D)
     start = 0
     for i, agg, f in zip(linear, aggs, folds, strict=True):
         part = z[:, start : start + agg.heads]
         start += agg.heads
         if f is None:
-            out[i] = agg._u(part) @ consumers[i][1]
+            out[i] = addmm(None, agg._u(part), consumers[i][1], onednn)
         else:
-            out[i] = torch.addmm(f.value_bias, part.flatten(1), f.value)
+            out[i] = addmm(f.value_bias, part.flatten(1), f.value, onednn)
     return out  # type: ignore[return-value]

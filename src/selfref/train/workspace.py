@@ -148,6 +148,7 @@ class Workspace:
         self.compile = bool(cfg.get("compile", False))  # an older config.yaml has no key
         if self.compile:
             check_compile(self.agent_name)
+        self.cpu_matmul: str = cfg.get("cpu_matmul", "blas")  # an older config.yaml has no key
         #: The name runs and snapshots are filed under: the agent, plus SR and its mode.
         self.run_name = self.agent_name + self.sr_cfg.tag
         self.snapshot: dict[str, Any] | None = None
@@ -247,6 +248,8 @@ class Workspace:
                     f"these agent.* settings (pretrain and finetune with the same ones): "
                     f"{first_line(exc)}"
                 ) from None
+        if self.cpu_matmul == "onednn":
+            self.agent.use_onednn()
         if self.compile:  # after the snapshot's weights are in: nothing is read from them
             self.agent.compile_update()
         extra_specs: dict[str, tuple[tuple[int, ...], Any]] = {}

@@ -1,0 +1,182 @@
+"""`cpu_matmul=onednn`: the networks' fp32 products on a CPU through oneDNN instead of MKL.
+
+Why: PyTorch's CPU wheels send every fp32 product to MKL, and on AMD CPUs MKL runs its generic
+Zen kernels (`mkl_blas_def_sgemm_kernel_0_zen` under perf), not its AVX-512 ones. oneDNN, which
+the same wheels ship, picks its kernels by the CPU's instruction set and runs AVX-512 there: a
+512×256 by 256×256 product took 0.37 ms against MKL's 0.79 on one core of this project's 2-core
+AMD EPYC (Zen 5) VM. PyTorch routes fp32 products to oneDNN itself only on aarch64 or at reduced
+precision (`matmul_precision`, bf16 inputs); this routes them at full precision: IEEE fp32
+products with fp32 accumulation, summed in another order than MKL's, so runs are deterministic
+but not bit-identical to `cpu_matmul=blas` (`tests/test_onednn.py`).
+
+How: `selfref::linear`, one custom op (oneDNN's linear; its gradient in `_Linear`), is what
+every `nn.Linear` of the agent's networks calls after `use_onednn` (`OneDNNLinear`), and SR's
+aggregators call for their own products (`addmm`). With `compile=true` the networks trace as
+plain `F.linear`, and an inductor pass (`RouteProducts`) puts the op in place of the graph's
+large products, the gradient's included; the op is opaque to inductor, one kernel call
+(inductor's own oneDNN lowering needs frozen weights). Products too small to repay oneDNN's
+~20 µs per call, and tensors not on a CPU or not fp32, take PyTorch's own path.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch._inductor.custom_graph_pass import CustomGraphPass
+
+from selfref.errors import ConfigError
+
+#: Below this many multiply-adds (m·k·n), or with a side under `_MIN_SIDE`, a product stays
+#: with MKL: oneDNN's per-call cost (~20 µs: its primitive cache) exceeds what its kernels save,
+#: and on a thin side (walker's 24-d states, an action head) MKL was as fast or faster
+#: (`benchmarks/onednn_update.py`).
+_MIN_MACS = 1 << 20
+_MIN_SIDE = 32
+
+_LIB = torch.library.Library("selfref", "DEF")  # the namespace of selfref's own ops
+_LIB.define("linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor")
+
+
+def available() -> bool:
+    """Whether this PyTorch build has oneDNN (every official x86 and aarch64 wheel does)."""
+    return bool(torch.backends.mkldnn.is_available())
+
+
+def _onednn_linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+
+
+_LIB.impl("linear", _onednn_linear, "CPU")
+
+
+@torch.library.register_fake("selfref::linear", lib=_LIB)
+def _fake(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return x.new_empty((*x.shape[:-1], weight.shape[0]))
+
+
+def _routed(x: Tensor, weight: Tensor, macs: int) -> bool:
+    return (
+        x.device.type == "cpu"
+        and x.dtype == weight.dtype == torch.float32
+        and macs >= _MIN_MACS
+        and min(x.shape[-1], weight.shape[0], x.numel() // max(x.shape[-1], 1)) >= _MIN_SIDE
+    )
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """`F.linear(x, weight, bias)`, through oneDNN where that pays (see the module's doc).
+    Under `torch.compile` it is `F.linear`: there `RouteProducts` reroutes the graph's
+    products, the gradient's included (dynamo traces `torch.func`'s gradient through the op,
+    not through `_Linear.backward`)."""
+    rows = x.numel() // max(x.shape[-1], 1)
+    if not torch.compiler.is_compiling() and _routed(
+        x, weight, rows * weight.shape[0] * weight.shape[1]
+    ):
+        return _Linear.apply(x, weight, bias)
+    return F.linear(x, weight, bias)
+
+
+def addmm(bias: Tensor | None, a: Tensor, b: Tensor, onednn: bool) -> Tensor:
+    """`bias + a @ b` (2-D a and b, bias a row or None), through `linear` with `onednn`; for
+    modules that multiply outside an `nn.Linear` (SR's aggregators)."""
+    if onednn:
+        return linear(a, b.t(), bias)
+    return a @ b if bias is None else torch.addmm(bias, a, b)
+
+
+class _Linear(torch.autograd.Function):
+    """`selfref::linear` with its gradient: dx = g·W and dW = gᵀ·x, each a product `linear`
+    routes on its own shape. (An autograd.Function with `setup_context`, which `torch.func`'s
+    transforms in `compile=true` accept; `torch.library.register_autograd` they refuse.)"""
+
+    @staticmethod
+    def forward(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:  # type: ignore[override]
+        return torch.ops.selfref.linear(x, weight, bias)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Tensor) -> None:  # type: ignore[override]
+        x, weight, bias = inputs
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        x, weight = ctx.saved_tensors
+        needs = ctx.needs_input_grad
+        g2 = grad.reshape(-1, grad.shape[-1])
+        gx = gw = gb = None
+        if needs[0]:
+            gx = linear(g2, weight.t()).view(x.shape)
+        if needs[1]:
+            gw = linear(g2.t(), x.reshape(-1, x.shape[-1]).t())
+        if ctx.has_bias and needs[2]:
+            gb = g2.sum(dim=0)
+        return gx, gw, gb
+
+
+class OneDNNLinear(nn.Linear):
+    """`nn.Linear` whose product is `linear` above: the same parameters and state-dict keys."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return linear(x, self.weight, self.bias)
+
+
+class RouteProducts(CustomGraphPass):
+    """An inductor post-grad pass (`compile=true` with `cpu_matmul=onednn`): each fp32 CPU
+    `mm(a, b)` and `addmm(bias, a, b)` (bias a row, unit scales) that `linear` would route
+    becomes `selfref::linear(a, bᵀ, bias)`. After the gradient is traced, so the forward's and
+    the backward's products alike; inductor calls the op as one opaque kernel."""
+
+    def __call__(self, graph: torch.fx.Graph) -> None:
+        aten = torch.ops.aten
+        for node in list(graph.nodes):
+            if node.op != "call_function":
+                continue
+            if node.target is aten.mm.default:
+                (a, b), bias = node.args, None
+            elif node.target is aten.addmm.default and not node.kwargs:
+                bias, a, b = node.args
+                if bias.meta["val"].dim() != 1:  # a full matrix added: leave it to MKL
+                    continue
+            else:
+                continue
+            va, vb = a.meta["val"], b.meta["val"]
+            m, (k, n) = va.shape[0], vb.shape
+            if not (va.device.type == "cpu" and va.dtype == vb.dtype == torch.float32):
+                continue
+            if m * k * n < _MIN_MACS or min(m, k, n) < _MIN_SIDE:
+                continue
+            with graph.inserting_before(node):
+                bt = graph.call_function(aten.permute.default, (b, [1, 0]))
+                bt.meta["val"] = vb.permute(1, 0)
+                new = graph.call_function(torch.ops.selfref.linear.default, (a, bt, bias))
+                new.meta.update(node.meta)
+            node.replace_all_uses_with(new)
+            graph.erase_node(node)
+
+    def uuid(self) -> str:
+        return f"selfref.onednn.RouteProducts:{_MIN_MACS}:{_MIN_SIDE}"
+
+
+def use_onednn(*modules: nn.Module | None) -> int:
+    """Route every `nn.Linear` inside `modules` through `linear`, and set `onednn = True` on
+    the modules that multiply on their own (an `onednn` attribute: SR's aggregators, which
+    then use `addmm`); returns how many layers. The layers change class in place
+    (`OneDNNLinear` adds no state), so optimisers, copies made before and checkpoints all keep
+    working."""
+    if not available():
+        raise ConfigError(
+            "cpu_matmul=onednn: this PyTorch build has no oneDNN (mkldnn); valid choices here: blas"
+        )
+    count = 0
+    for module in modules:
+        for layer in module.modules() if module is not None else ():
+            if type(layer) is nn.Linear:
+                layer.__class__ = OneDNNLinear
+                count += 1
+            elif isinstance(getattr(layer, "onednn", None), bool):
+                layer.onednn = True  # type: ignore[assignment]
+    return count

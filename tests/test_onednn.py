@@ -1,0 +1,187 @@
+"""`cpu_matmul=onednn` (selfref.agents.onednn): oneDNN's products are the products.
+
+The truths: each product and its gradient computed in float64 by PyTorch's own `F.linear` (so
+oneDNN's fp32 result must be within fp32 rounding of it), which op actually ran (a dispatch log,
+so a silent fallback to MKL cannot pass), and `DDPG.update` on an identical twin with
+`cpu_matmul=blas`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+from conftest import compose_cfg
+from test_compiled import assert_metrics, assert_same, sr_train, sr_twins, train, twins
+from test_compiled import state as state_of
+from test_workspace import pretrain
+from torch import nn
+from torch.func import grad
+from torch.fx.experimental.proxy_tensor import make_fx
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from selfref.agents import onednn
+from selfref.agents.onednn import OneDNNLinear, RouteProducts, linear, use_onednn
+from selfref.errors import ConfigError
+from selfref.train.workspace import Workspace
+
+pytestmark = pytest.mark.skipif(not onednn.available(), reason="PyTorch built without oneDNN")
+OP = "selfref.linear.default"
+
+
+class OpLog(TorchDispatchMode):
+    """The names of the ATen and custom ops that ran."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ops: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+        self.ops.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+def reference(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    return F.linear(x.double(), w.double(), None if b is None else b.double())
+
+
+@pytest.mark.parametrize("shape", [(512, 256, 256), (300, 78, 512), (4, 128, 256, 64)])
+@pytest.mark.parametrize("bias", [True, False])
+def test_a_large_product_runs_in_onednn_and_equals_the_float64_product(shape, bias):
+    *rows, k, n = shape
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(*rows, k, generator=g, requires_grad=True)
+    w = torch.randn(n, k, generator=g, requires_grad=True)
+    b = torch.randn(n, generator=g, requires_grad=True) if bias else None
+    with OpLog() as log:
+        y = linear(x, w, b)
+    assert OP in log.ops and "aten.addmm.default" not in log.ops
+    torch.testing.assert_close(y.double(), reference(x, w, b), rtol=1e-5, atol=1e-4)
+    upstream = torch.randn(y.shape, generator=g)
+    inputs = (x, w) if b is None else (x, w, b)
+    got = torch.autograd.grad(y, inputs, upstream)
+    want = torch.autograd.grad(reference(x, w, b), inputs, upstream.double())
+    for a, e in zip(got, want, strict=True):
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-3)
+
+
+def test_small_or_non_fp32_products_stay_with_pytorch_exactly():
+    x, w = torch.randn(512, 256), torch.randn(6, 256)  # an action head: a side under 32
+    tiny_x, tiny_w = torch.randn(1, 24), torch.randn(256, 24)  # acting: one row
+    with OpLog() as log:
+        a = linear(x, w)
+        c = linear(tiny_x, tiny_w)
+        d = linear(x.double(), torch.randn(256, 256, dtype=torch.float64))
+    assert OP not in log.ops
+    assert torch.equal(a, F.linear(x, w)) and torch.equal(c, F.linear(tiny_x, tiny_w))
+    assert d.dtype == torch.float64
+
+
+def test_weights_changed_in_place_are_read_again():
+    """Adam steps the parameters in place: a cached copy of the weights would go stale."""
+    x, w = torch.randn(512, 256), torch.randn(256, 256)
+    before = linear(x, w)
+    with torch.no_grad():
+        w.mul_(-2.0)
+    torch.testing.assert_close(linear(x, w).double(), reference(x, w, None), rtol=1e-5,
+                               atol=1e-4)  # fmt: skip
+    torch.testing.assert_close(linear(x, w), -2.0 * before, rtol=1e-5, atol=1e-4)
+
+
+def test_use_onednn_keeps_the_parameters_and_their_names():
+    net = nn.Sequential(nn.Linear(24, 256), nn.LayerNorm(256), nn.Linear(256, 6))
+    params, keys = list(net.parameters()), list(net.state_dict())
+    assert use_onednn(net, None) == 2
+    assert [type(m) for m in net] == [OneDNNLinear, nn.LayerNorm, OneDNNLinear]
+    assert list(net.parameters()) == params and list(net.state_dict()) == keys
+
+
+def test_the_inductor_pass_routes_the_gradients_products_and_keeps_their_values():
+    """`RouteProducts` on the ATen graph of a gradient (as compile=true's is traced): the
+    rewritten graph has oneDNN's op in place of every large mm/addmm and computes the same."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(512, 64, generator=g)
+    params = {"w1": torch.randn(256, 64, generator=g) / 8, "b1": torch.randn(256, generator=g),
+              "w2": torch.randn(128, 256, generator=g) / 16}  # fmt: skip
+
+    def loss(p: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        return F.linear(torch.tanh(F.linear(x, p["w1"], p["b1"])), p["w2"]).square().mean()
+
+    gm = make_fx(grad(loss))(params, x)
+    products = ("aten.mm.default", "aten.addmm.default")
+    before = sum(str(n.target) in products for n in gm.graph.nodes)
+    RouteProducts()(gm.graph)
+    gm.recompile()
+    after = [str(n.target) for n in gm.graph.nodes]
+    assert before >= 4 and after.count(OP) == before and not set(products) & set(after)
+    want = grad(loss)({k: v.double() for k, v in params.items()}, x.double())
+    for k, v in gm(params, x).items():
+        torch.testing.assert_close(v.double(), want[k], rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_an_rnd_update_through_onednn_is_the_blas_update_and_deterministic(monkeypatch):
+    monkeypatch.setattr(onednn, "_MIN_MACS", 1)  # route the test's small networks too
+    blas, routed = twins("rnd", rep_dim=16)
+    _, again = twins("rnd", rep_dim=16)
+    routed.use_onednn()
+    again.use_onednn()
+    with OpLog() as log:
+        routed_metrics = train(routed, 5, True)
+    assert log.ops.count(OP) > 20  # forward and backward products of every network
+    assert_metrics(train(blas, 5, True), routed_metrics)
+    assert_same(blas, routed)
+    train(again, 5, True)
+    for a, b in zip(state_of(routed).values(), state_of(again).values(), strict=True):
+        assert torch.equal(a, b)  # seeded: bit for bit
+
+
+def test_an_sr_update_routes_the_aggregators_own_products_too(monkeypatch):
+    """SR's attention multiplies outside any nn.Linear (query folds, folded value maps): those
+    products go to oneDNN as well, and the update stays the BLAS one."""
+    monkeypatch.setattr(onednn, "_MIN_MACS", 1)
+    monkeypatch.setattr(onednn, "_MIN_SIDE", 1)
+    blas, routed, replay = sr_twins({"mode": "query"})
+    routed.use_onednn()
+    aggregators = [routed.actor.aggregator, routed.critic.aggregator,
+                   routed.critic_target.aggregator]  # fmt: skip
+    assert all(a.onednn for a in aggregators)
+    batches = [replay.sample(32) for _ in range(4)]
+    with OpLog() as log:
+        routed_metrics = sr_train(routed, batches, True)
+    with_aggregators = log.ops.count(OP)
+    assert_metrics(sr_train(blas, batches, True), routed_metrics)
+    assert_same(blas, routed)
+    for a in aggregators:
+        a.onednn = False
+    with OpLog() as log:
+        sr_train(routed, batches[:1] * 4, True)
+    assert with_aggregators > log.ops.count(OP) > 0
+
+
+def test_a_run_with_cpu_matmul_onednn_trains_through_it(tmp_path: Path, tiny, monkeypatch):
+    monkeypatch.setattr(onednn, "_MIN_MACS", 1)
+    ws = pretrain(tmp_path, tiny, cpu_matmul="onednn")
+    layers = [m for net in (ws.agent.actor, ws.agent.critic, ws.agent.method)
+              for m in net.modules() if isinstance(m, nn.Linear)]  # fmt: skip
+    assert layers and all(type(m) is OneDNNLinear for m in layers)
+    assert (ws.run_dir / "train.csv").read_text().count("\n") > 1
+
+
+def test_a_bad_cpu_matmul_is_refused_in_one_line(tmp_path: Path, tiny):
+    with pytest.raises(ConfigError, match=r"cpu_matmul.*mkl.*blas, onednn") as info:
+        cfg = compose_cfg("pretrain", ["agent=rnd", f"root_dir={tmp_path}", "cpu_matmul=mkl",
+                                       *tiny])  # fmt: skip
+        Workspace(cfg, cfg.run_dir)
+    assert "\n" not in str(info.value)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_the_compiled_update_through_onednn_matches_the_eager_update(monkeypatch):
+    monkeypatch.setattr(onednn, "_MIN_MACS", 1)
+    eager, compiled = twins("rnd", rep_dim=16)
+    compiled.use_onednn()
+    compiled.compile_update()
+    assert_metrics(train(eager, 5, True), train(compiled, 5, True))
+    assert_same(eager, compiled)
