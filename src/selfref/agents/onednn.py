@@ -3,11 +3,11 @@
 Why: PyTorch's CPU wheels send every fp32 product to MKL, and on AMD CPUs MKL runs its generic
 Zen kernels (`mkl_blas_def_sgemm_kernel_0_zen` under perf), not its AVX-512 ones. oneDNN, which
 the same wheels ship, picks its kernels by the CPU's instruction set and runs AVX-512 there: a
-512×256 by 256×256 product took 0.37 ms against MKL's 0.79 on one core of this project's 2-core
-AMD EPYC (Zen 5) VM. PyTorch routes fp32 products to oneDNN itself only on aarch64 or at reduced
-precision (`matmul_precision`, bf16 inputs); this routes them at full precision: IEEE fp32
-products with fp32 accumulation, summed in another order than MKL's, so runs are deterministic
-but not bit-identical to `cpu_matmul=blas` (`tests/test_onednn.py`).
+512×256 by 256×1024 product took 0.79 ms against MKL's 1.52 on this project's 2-core AMD EPYC
+(Zen 5) VM (`benchmarks/onednn_update.py`). PyTorch routes fp32 products to oneDNN itself only
+on aarch64 or at reduced precision (`matmul_precision`, bf16 inputs); this routes them at full
+precision: IEEE fp32 products with fp32 accumulation, summed in another order than MKL's, so
+runs are deterministic but not bit-identical to `cpu_matmul=blas` (`tests/test_onednn.py`).
 
 How: `selfref::linear`, one custom op (oneDNN's linear; its gradient in `_Linear`), is what
 every `nn.Linear` of the agent's networks calls after `use_onednn` (`OneDNNLinear`), and SR's
