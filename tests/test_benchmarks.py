@@ -76,3 +76,28 @@ def test_train_speed_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     monkeypatch.setattr(sys, "argv", argv)
     train_speed.main()
     assert out.exists() and "NaN" not in out.read_text()
+
+
+def test_onednn_update_times_both_libraries_per_product(monkeypatch: pytest.MonkeyPatch) -> None:
+    onednn_update = importlib.import_module("onednn_update")
+    monkeypatch.setattr(onednn_update, "SHAPES", [(64, 32, 48)])
+    rows = onednn_update.products()
+    assert [r["product"] for r in rows] == ["forward", "dx", "dW"]
+    assert all(r["mkl_us"] > 0 and r["onednn_us"] > 0 for r in rows)
+
+
+@pytest.mark.parametrize(
+    ("variant", "expected"),
+    [
+        ("rnd", ["sr=off", "compile=false", "cpu_matmul=blas"]),
+        ("rnd_onednn", ["sr=off", "compile=false", "cpu_matmul=onednn"]),
+        ("rnd_sr_onednn_compiled", ["sr=on", "compile=true", "cpu_matmul=onednn"]),
+    ],
+)
+def test_vs_urlb_runs_each_variant_with_its_settings(
+    variant: str, expected: list[str], tmp_path: Path
+) -> None:
+    vs_urlb = importlib.import_module("vs_urlb")
+    setup = vs_urlb.Setup(tmp_path, tmp_path, 7010, 2, [])
+    cmd = vs_urlb.command(variant, "walker", tmp_path / "run", setup)
+    assert all(e in cmd for e in expected), cmd
