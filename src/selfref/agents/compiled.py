@@ -55,7 +55,8 @@ def inductor_options(sr: bool, onednn: bool = False) -> dict[str, Any]:
     42 ms). Without SR the loops are few and large, and inductor's threads pay (RND: 0.79–0.81
     of eager with them, 0.93–1.03 with one). `benchmarks/compiled_update.py [--sr]`.
     With `onednn` (`cpu_matmul=onednn`), the graph's products go to oneDNN
-    (`selfref.agents.onednn.RouteProducts`)."""
+    (`selfref.agents.onednn.RouteProducts`); with SR its kernels' one thread still pays there
+    (an SR update at quadruped: 45 ms with one, 81 ms with two; walker 29 against 43)."""
     options: dict[str, Any] = {"cpp.threads": 1} if sr else {}
     if onednn:
         from selfref.agents.onednn import RouteProducts
