@@ -9,19 +9,24 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 from conftest import compose_cfg
 from test_compiled import assert_metrics, assert_same, sr_train, sr_twins, train, twins
 from test_compiled import state as state_of
+from test_methods import ACT as M_ACT
+from test_methods import DDPG_CFG as M_DDPG
+from test_methods import OBS as M_OBS
+from test_methods import random_batch as method_batch
 from test_workspace import pretrain
 from torch import nn
 from torch.func import grad
 from torch.fx.experimental.proxy_tensor import make_fx
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from selfref.agents import onednn
+from selfref.agents import METHODS, make_agent, onednn
 from selfref.agents.onednn import OneDNNLinear, RouteProducts, linear, use_onednn
 from selfref.errors import ConfigError
 from selfref.train.workspace import Workspace
@@ -185,3 +190,38 @@ def test_the_compiled_update_through_onednn_matches_the_eager_update(monkeypatch
     compiled.compile_update()
     assert_metrics(train(eager, 5, True), train(compiled, 5, True))
     assert_same(eager, compiled)
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_every_method_updates_through_onednn_as_through_blas(name, monkeypatch):
+    """`cpu_matmul=onednn` covers every method: its networks' products go to oneDNN, and one
+    pretraining update (its own step included) equals the BLAS one on a twin."""
+    monkeypatch.setattr(onednn, "_MIN_MACS", 1)
+    monkeypatch.setattr(onednn, "_MIN_SIDE", 1)
+    agents = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        np.random.seed(0)
+        agents.append(make_agent(name, M_OBS, M_ACT, torch.device("cpu"), M_DDPG, {}, 0))
+    blas, routed = agents
+    routed.use_onednn()
+    method = blas.method
+    assert method is not None
+    batch = method_batch(method.skill_dim)
+    if method.skill_dim:  # skills of the method's own kind, the same for both
+        np.random.seed(1)
+        skills = np.stack([method.init_meta()["skill"] for _ in range(batch.obs.shape[0])])
+        batch.extras["skill"] = batch.next_extras["skill"] = torch.as_tensor(skills)
+    results = []
+    for agent in (blas, routed):
+        torch.manual_seed(2)
+        np.random.seed(2)
+        with OpLog() as log:
+            results.append(agent.update(batch, step=10, reward_free=True))
+        ops = log.ops
+    assert ops.count(OP) > 0
+    assert_metrics([results[0]], [results[1]])
+    # (SMM's ft_returns is its finetuning record, NaN until then.) atol: Adam's first step is
+    # ±lr wherever a gradient is nonzero, so a near-zero gradient's rounding moves an entry by
+    # a fraction of lr (SMM's VAE: one entry in 22,500 by 5e-5 where steps are 1e-2).
+    assert_same(blas, routed, atol=1e-4, skip=("ft_returns",))
