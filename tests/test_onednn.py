@@ -182,6 +182,31 @@ def test_a_bad_cpu_matmul_is_refused_in_one_line(tmp_path: Path, tiny):
     assert not any(tmp_path.iterdir())
 
 
+def test_inductor_runs_the_pass_and_the_compiled_gradient_is_right():
+    """Inside a real `torch.compile` (caches off, so the pass runs): the graph's products are
+    rewritten, and the compiled gradient equals the float64 one."""
+    calls: list[int] = []
+
+    class Counting(RouteProducts):
+        def __call__(self, graph: torch.fx.Graph) -> None:
+            super().__call__(graph)
+            calls.append(sum(n.target is torch.ops.selfref.linear.default for n in graph.nodes))
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(256, 64, generator=g)
+    params = {"w": torch.randn(128, 64, generator=g) / 8, "b": torch.randn(128, generator=g)}
+
+    def loss(p: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(F.linear(x, p["w"], p["b"])).square().mean()
+
+    options = {"post_grad_custom_post_pass": Counting(), "fx_graph_cache": False}
+    got = torch.compile(grad(loss), fullgraph=True, options=options)(params, x)
+    assert calls and calls[0] >= 2  # the forward product and the weight gradient's
+    want = grad(loss)({k: v.double() for k, v in params.items()}, x.double())
+    for k, v in got.items():
+        torch.testing.assert_close(v.double(), want[k], rtol=1e-4, atol=1e-6, msg=k)
+
+
 @pytest.mark.slow
 def test_the_compiled_update_through_onednn_matches_the_eager_update(monkeypatch):
     monkeypatch.setattr(onednn, "_MIN_MACS", 1)
@@ -189,6 +214,13 @@ def test_the_compiled_update_through_onednn_matches_the_eager_update(monkeypatch
     compiled.use_onednn()
     compiled.compile_update()
     assert_metrics(train(eager, 5, True), train(compiled, 5, True))
+    assert_same(eager, compiled)
+    monkeypatch.setattr(onednn, "_MIN_SIDE", 1)  # SR's tiny test aggregators too
+    eager, compiled, replay = sr_twins({"mode": "query"})
+    compiled.use_onednn()
+    compiled.compile_update()
+    batches = [replay.sample(32) for _ in range(5)]
+    assert_metrics(sr_train(eager, batches, True), sr_train(compiled, batches, True))
     assert_same(eager, compiled)
 
 

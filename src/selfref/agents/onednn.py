@@ -139,8 +139,8 @@ class RouteProducts(CustomGraphPass):
                 (a, b), bias = node.args, None
             elif node.target is aten.addmm.default and not node.kwargs:
                 bias, a, b = node.args
-                if bias.meta["val"].dim() != 1:  # a full matrix added: leave it to MKL
-                    continue
+                if bias.meta["val"].shape != (b.meta["val"].shape[1],):  # oneDNN: a full row
+                    continue  # (a matrix, or a broadcast (1,) bias: left to MKL)
             else:
                 continue
             va, vb = a.meta["val"], b.meta["val"]
