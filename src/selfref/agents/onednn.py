@@ -57,12 +57,14 @@ def _fake(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return x.new_empty((*x.shape[:-1], weight.shape[0]))
 
 
-def _routed(x: Tensor, weight: Tensor, macs: int) -> bool:
+def _routed(a: Tensor, b: Tensor, m: int, k: int, n: int) -> bool:
+    """Whether an m×k by k×n product of `a` and `b` (tensors or the graph's fake ones) goes to
+    oneDNN: fp32 on a CPU, and large enough to pay."""
     return (
-        x.device.type == "cpu"
-        and x.dtype == weight.dtype == torch.float32
-        and macs >= _MIN_MACS
-        and min(x.shape[-1], weight.shape[0], x.numel() // max(x.shape[-1], 1)) >= _MIN_SIDE
+        a.device.type == "cpu"
+        and a.dtype == b.dtype == torch.float32
+        and m * k * n >= _MIN_MACS
+        and min(m, k, n) >= _MIN_SIDE
     )
 
 
@@ -72,9 +74,7 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     products, the gradient's included (dynamo traces `torch.func`'s gradient through the op,
     not through `_Linear.backward`)."""
     rows = x.numel() // max(x.shape[-1], 1)
-    if not torch.compiler.is_compiling() and _routed(
-        x, weight, rows * weight.shape[0] * weight.shape[1]
-    ):
+    if not torch.compiler.is_compiling() and _routed(x, weight, rows, x.shape[-1], weight.shape[0]):
         return _Linear.apply(x, weight, bias)
     return F.linear(x, weight, bias)
 
@@ -144,10 +144,7 @@ class RouteProducts(CustomGraphPass):
             else:
                 continue
             va, vb = a.meta["val"], b.meta["val"]
-            m, (k, n) = va.shape[0], vb.shape
-            if not (va.device.type == "cpu" and va.dtype == vb.dtype == torch.float32):
-                continue
-            if m * k * n < _MIN_MACS or min(m, k, n) < _MIN_SIDE:
+            if not _routed(va, vb, va.shape[0], *vb.shape):
                 continue
             with graph.inserting_before(node):
                 bt = graph.call_function(aten.permute.default, (b, [1, 0]))
