@@ -207,6 +207,35 @@ def test_inductor_runs_the_pass_and_the_compiled_gradient_is_right():
         torch.testing.assert_close(v.double(), want[k], rtol=1e-4, atol=1e-6, msg=k)
 
 
+def test_a_gradient_summed_over_two_consumers_is_one_product_with_the_sum_as_a_post_op():
+    """A feature read by two layers gets its gradient as g1·V1 + g2·V2, which inductor writes
+    as addmm with a matrix bias: the pass gives it to `selfref::linear_add` (oneDNN adds the
+    matrix to the product), and the compiled gradient still equals the float64 one."""
+    added: list[int] = []
+
+    class Counting(RouteProducts):
+        def __call__(self, graph: torch.fx.Graph) -> None:
+            super().__call__(graph)
+            added.append(sum(n.target is torch.ops.selfref.linear_add.default for n in graph.nodes))
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(256, 64, generator=g)
+    params = {"w": torch.randn(128, 64, generator=g) / 8,
+              "v1": torch.randn(96, 128, generator=g) / 8,
+              "v2": torch.randn(96, 128, generator=g) / 8}  # fmt: skip
+
+    def loss(p: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        h = torch.tanh(F.linear(x, p["w"]))
+        return (torch.tanh(F.linear(h, p["v1"])) * torch.sigmoid(F.linear(h, p["v2"]))).sum()
+
+    options = {"post_grad_custom_post_pass": Counting(), "fx_graph_cache": False}
+    got = torch.compile(grad(loss), fullgraph=True, options=options)(params, x)
+    assert added == [1]
+    want = grad(loss)({k: v.double() for k, v in params.items()}, x.double())
+    for k, v in got.items():
+        torch.testing.assert_close(v.double(), want[k], rtol=1e-4, atol=1e-5, msg=k)
+
+
 @pytest.mark.slow
 def test_the_compiled_update_through_onednn_matches_the_eager_update(monkeypatch):
     monkeypatch.setattr(onednn, "_MIN_MACS", 1)

@@ -38,6 +38,7 @@ _MIN_SIDE = 32
 
 _LIB = torch.library.Library("selfref", "DEF")  # the namespace of selfref's own ops
 _LIB.define("linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor")
+_LIB.define("linear_add(Tensor x, Tensor other, Tensor weight) -> Tensor")
 
 
 def available() -> bool:
@@ -49,11 +50,22 @@ def _onednn_linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
 
 
+def _onednn_linear_add(x: Tensor, other: Tensor, weight: Tensor) -> Tensor:
+    """other + x·weightᵀ, the sum a post-op of the product (a gradient's two terms summed)."""
+    return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight, None, "add")
+
+
 _LIB.impl("linear", _onednn_linear, "CPU")
+_LIB.impl("linear_add", _onednn_linear_add, "CPU")
 
 
 @torch.library.register_fake("selfref::linear", lib=_LIB)
 def _fake(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return x.new_empty((*x.shape[:-1], weight.shape[0]))
+
+
+@torch.library.register_fake("selfref::linear_add", lib=_LIB)
+def _fake_add(x: Tensor, other: Tensor, weight: Tensor) -> Tensor:
     return x.new_empty((*x.shape[:-1], weight.shape[0]))
 
 
@@ -126,9 +138,11 @@ class OneDNNLinear(nn.Linear):
 
 class RouteProducts(CustomGraphPass):
     """An inductor post-grad pass (`compile=true` with `cpu_matmul=onednn`): each fp32 CPU
-    `mm(a, b)` and `addmm(bias, a, b)` (bias a row, unit scales) that `linear` would route
-    becomes `selfref::linear(a, bᵀ, bias)`. After the gradient is traced, so the forward's and
-    the backward's products alike; inductor calls the op as one opaque kernel."""
+    `mm(a, b)` and `addmm(bias, a, b)` (unit scales) that `linear` would route becomes
+    `selfref::linear(a, bᵀ, bias)` for a row bias, `selfref::linear_add(a, bias, bᵀ)` for a
+    matrix one (where the gradient sums two paths' terms, oneDNN adds it as a post-op). After
+    the gradient is traced, so the forward's and the backward's products alike; inductor calls
+    the op as one opaque kernel."""
 
     def __call__(self, graph: torch.fx.Graph) -> None:
         aten = torch.ops.aten
@@ -139,23 +153,30 @@ class RouteProducts(CustomGraphPass):
                 (a, b), bias = node.args, None
             elif node.target is aten.addmm.default and not node.kwargs:
                 bias, a, b = node.args
-                if bias.meta["val"].shape != (b.meta["val"].shape[1],):  # oneDNN: a full row
-                    continue  # (a matrix, or a broadcast (1,) bias: left to MKL)
             else:
                 continue
             va, vb = a.meta["val"], b.meta["val"]
             if not _routed(va, vb, va.shape[0], *vb.shape):
                 continue
+            add = False
+            if bias is not None:
+                shape = bias.meta["val"].shape
+                add = shape == (va.shape[0], vb.shape[1])  # a matrix: summed as a post-op
+                if not add and shape != (vb.shape[1],):  # oneDNN's bias is a full row: a
+                    continue  # broadcast (1,) one is left to MKL
             with graph.inserting_before(node):
                 bt = graph.call_function(aten.permute.default, (b, [1, 0]))
                 bt.meta["val"] = vb.permute(1, 0)
-                new = graph.call_function(torch.ops.selfref.linear.default, (a, bt, bias))
+                if add:
+                    new = graph.call_function(torch.ops.selfref.linear_add.default, (a, bias, bt))
+                else:
+                    new = graph.call_function(torch.ops.selfref.linear.default, (a, bt, bias))
                 new.meta.update(node.meta)
             node.replace_all_uses_with(new)
             graph.erase_node(node)
 
     def uuid(self) -> str:
-        return f"selfref.onednn.RouteProducts:{_MIN_MACS}:{_MIN_SIDE}"
+        return f"selfref.onednn.RouteProducts:2:{_MIN_MACS}:{_MIN_SIDE}"
 
 
 def use_onednn(*modules: nn.Module | None) -> int:
