@@ -71,6 +71,22 @@ def test_a_large_product_runs_in_onednn_and_equals_the_float64_product(shape, bi
         torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-3)
 
 
+@pytest.mark.parametrize(("k", "n", "copied"), [(78, 256, (78, 512)), (512, 256, (256, 512))])
+def test_a_weight_gradient_copies_the_narrower_of_its_two_operands(k, n, copied):
+    """dW = gᵀ·x over a batch of 512: oneDNN needs its input contiguous, and gᵀ and xᵀ both
+    are not, so one of g (512×n) and x (512×k) is copied transposed: the narrower one."""
+    g, x = torch.randn(512, n), torch.randn(512, k)
+    assert onednn._transposed_pays(g.t(), x) == (k < n)
+    assert not onednn._transposed_pays(g.t().contiguous(), x)  # nothing to copy that way
+    w = torch.randn(n, k, requires_grad=True)
+    y = linear(x, w)
+    with torch.profiler.profile(record_shapes=True) as prof:
+        (gw,) = torch.autograd.grad(y, w, g)
+    shapes = [tuple(e.input_shapes[0]) for e in prof.events() if e.name == "aten::copy_"]
+    assert shapes == [copied]
+    torch.testing.assert_close(gw.double(), g.double().t() @ x.double(), rtol=1e-5, atol=1e-3)
+
+
 def test_small_or_non_fp32_products_stay_with_pytorch_exactly():
     x, w = torch.randn(512, 256), torch.randn(6, 256)  # an action head: a side under 32
     tiny_x, tiny_w = torch.randn(1, 24), torch.randn(256, 24)  # acting: one row

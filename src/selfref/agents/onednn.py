@@ -80,6 +80,18 @@ def _routed(a: Tensor, b: Tensor, m: int, k: int, n: int) -> bool:
     )
 
 
+def _transposed_pays(a: Tensor, b: Tensor) -> bool:
+    """Whether a @ b is cheaper as (bᵀ @ aᵀ)ᵀ = `linear(bᵀ, a)ᵀ`: oneDNN's input (not its weight)
+    must be contiguous, so `linear(a, bᵀ)` copies a non-contiguous a (m·k values) and the
+    transposed form a non-contiguous bᵀ (n·k). A weight gradient gᵀ·x is both: copying the
+    narrower of g and x (quadruped's first layer: x, 78 wide, not g, 256) took 113 µs against
+    209 (`benchmarks/onednn_update.py`'s shapes, 2 threads)."""
+    (m, k), n = a.shape, b.shape[1]
+    copy_a = 0 if a.is_contiguous() else m * k
+    copy_bt = 0 if b.t().is_contiguous() else n * k
+    return copy_bt < copy_a
+
+
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     """`F.linear(x, weight, bias)`, through oneDNN where that pays (see the module's doc).
     Under `torch.compile` it is `F.linear`: there `RouteProducts` reroutes the graph's
@@ -123,7 +135,11 @@ class _Linear(torch.autograd.Function):
         if needs[0]:
             gx = linear(g2, weight.t()).view(x.shape)
         if needs[1]:
-            gw = linear(g2.t(), x.reshape(-1, x.shape[-1]).t())
+            x2 = x.reshape(-1, x.shape[-1])
+            if _transposed_pays(g2.t(), x2):
+                gw = linear(x2.t(), g2.t()).t()
+            else:
+                gw = linear(g2.t(), x2.t())
         if ctx.has_bias and needs[2]:
             gb = g2.sum(dim=0)
         return gx, gw, gb
@@ -167,16 +183,24 @@ class RouteProducts(CustomGraphPass):
             with graph.inserting_before(node):
                 bt = graph.call_function(aten.permute.default, (b, [1, 0]))
                 bt.meta["val"] = vb.permute(1, 0)
-                if add:
-                    new = graph.call_function(torch.ops.selfref.linear_add.default, (a, bias, bt))
+                if bias is None and _transposed_pays(va, vb):  # (bᵀ·aᵀ)ᵀ
+                    out_t = graph.call_function(torch.ops.selfref.linear.default, (bt, a, None))
+                    out_t.meta["val"] = va.new_empty((vb.shape[1], va.shape[0]))
+                    new = graph.call_function(aten.permute.default, (out_t, [1, 0]))
+                    new.meta.update(node.meta)
+                    new.meta["val"] = out_t.meta["val"].permute(1, 0)
                 else:
-                    new = graph.call_function(torch.ops.selfref.linear.default, (a, bt, bias))
-                new.meta.update(node.meta)
+                    if add:
+                        args, op = (a, bias, bt), torch.ops.selfref.linear_add.default
+                    else:
+                        args, op = (a, bt, bias), torch.ops.selfref.linear.default
+                    new = graph.call_function(op, args)
+                    new.meta.update(node.meta)
             node.replace_all_uses_with(new)
             graph.erase_node(node)
 
     def uuid(self) -> str:
-        return f"selfref.onednn.RouteProducts:2:{_MIN_MACS}:{_MIN_SIDE}"
+        return f"selfref.onednn.RouteProducts:3:{_MIN_MACS}:{_MIN_SIDE}"
 
 
 def use_onednn(*modules: nn.Module | None) -> int:
