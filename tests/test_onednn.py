@@ -198,16 +198,27 @@ def test_a_bad_cpu_matmul_is_refused_in_one_line(tmp_path: Path, tiny):
     assert not any(tmp_path.iterdir())
 
 
-def test_inductor_runs_the_pass_and_the_compiled_gradient_is_right():
-    """Inside a real `torch.compile` (caches off, so the pass runs): the graph's products are
-    rewritten, and the compiled gradient equals the float64 one."""
-    calls: list[int] = []
+def compiled_gradient_counting(loss, params, x, op, atol):  # type: ignore[no-untyped-def]
+    """grad(loss) inside a real `torch.compile` with `RouteProducts` (caches off, so the pass
+    runs), checked against the float64 gradient; returns how many `op` nodes each graph had
+    after the pass."""
+    counts: list[int] = []
 
     class Counting(RouteProducts):
         def __call__(self, graph: torch.fx.Graph) -> None:
             super().__call__(graph)
-            calls.append(sum(n.target is torch.ops.selfref.linear.default for n in graph.nodes))
+            counts.append(sum(n.target is op for n in graph.nodes))
 
+    options = {"post_grad_custom_post_pass": Counting(), "fx_graph_cache": False}
+    got = torch.compile(grad(loss), fullgraph=True, options=options)(params, x)
+    want = grad(loss)({k: v.double() for k, v in params.items()}, x.double())
+    for k, v in got.items():
+        torch.testing.assert_close(v.double(), want[k], rtol=1e-4, atol=atol, msg=k)
+    return counts
+
+
+def test_inductor_runs_the_pass_and_the_compiled_gradient_is_right():
+    """The graph's products are rewritten, and the compiled gradient equals the float64 one."""
     g = torch.Generator().manual_seed(0)
     x = torch.randn(256, 64, generator=g)
     params = {"w": torch.randn(128, 64, generator=g) / 8, "b": torch.randn(128, generator=g)}
@@ -215,25 +226,14 @@ def test_inductor_runs_the_pass_and_the_compiled_gradient_is_right():
     def loss(p: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
         return torch.tanh(F.linear(x, p["w"], p["b"])).square().mean()
 
-    options = {"post_grad_custom_post_pass": Counting(), "fx_graph_cache": False}
-    got = torch.compile(grad(loss), fullgraph=True, options=options)(params, x)
+    calls = compiled_gradient_counting(loss, params, x, torch.ops.selfref.linear.default, 1e-6)
     assert calls and calls[0] >= 2  # the forward product and the weight gradient's
-    want = grad(loss)({k: v.double() for k, v in params.items()}, x.double())
-    for k, v in got.items():
-        torch.testing.assert_close(v.double(), want[k], rtol=1e-4, atol=1e-6, msg=k)
 
 
 def test_a_gradient_summed_over_two_consumers_is_one_product_with_the_sum_as_a_post_op():
     """A feature read by two layers gets its gradient as g1·V1 + g2·V2, which inductor writes
     as addmm with a matrix bias: the pass gives it to `selfref::linear_add` (oneDNN adds the
     matrix to the product), and the compiled gradient still equals the float64 one."""
-    added: list[int] = []
-
-    class Counting(RouteProducts):
-        def __call__(self, graph: torch.fx.Graph) -> None:
-            super().__call__(graph)
-            added.append(sum(n.target is torch.ops.selfref.linear_add.default for n in graph.nodes))
-
     g = torch.Generator().manual_seed(0)
     x = torch.randn(256, 64, generator=g)
     params = {"w": torch.randn(128, 64, generator=g) / 8,
@@ -244,12 +244,8 @@ def test_a_gradient_summed_over_two_consumers_is_one_product_with_the_sum_as_a_p
         h = torch.tanh(F.linear(x, p["w"]))
         return (torch.tanh(F.linear(h, p["v1"])) * torch.sigmoid(F.linear(h, p["v2"]))).sum()
 
-    options = {"post_grad_custom_post_pass": Counting(), "fx_graph_cache": False}
-    got = torch.compile(grad(loss), fullgraph=True, options=options)(params, x)
+    added = compiled_gradient_counting(loss, params, x, torch.ops.selfref.linear_add.default, 1e-5)
     assert added == [1]
-    want = grad(loss)({k: v.double() for k, v in params.items()}, x.double())
-    for k, v in got.items():
-        torch.testing.assert_close(v.double(), want[k], rtol=1e-4, atol=1e-5, msg=k)
 
 
 @pytest.mark.slow
