@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from compiled_update import STEP, best_gflops, setup
 
-from selfref.agents.onednn import linear
+from selfref.agents.onednn import mm
 from selfref.utils import flush_denormals, keep_freed_memory
 
 SHAPES = [(512, 24, 256), (512, 78, 256), (512, 256, 256), (512, 256, 512), (512, 256, 1024)]
@@ -43,18 +43,19 @@ def per_call(fn: Any, calls: int = 200) -> float:
 
 
 def products() -> list[dict[str, Any]]:
-    """m×k by k×n in MKL (`torch.mm`) and oneDNN (`linear`), as forward, dx and dW products."""
+    """m×k by k×n in MKL (`torch.mm`) and oneDNN (`mm`: `linear` in the orientation that copies
+    less, as the gradient computes dW), as forward, dx and dW products."""
     rows = []
     for m, k, n in SHAPES:
         x, w, g = torch.randn(m, k), torch.randn(n, k), torch.randn(m, n)
-        cases = {  # (a, b) with y = x·Wᵀ, dx = g·W, dW = gᵀ·x each as a @ b = linear(a, bᵀ)
+        cases = {  # (a, b) with y = x·Wᵀ, dx = g·W, dW = gᵀ·x each as a @ b
             "forward": (x, w.t()),
             "dx": (g, w),
             "dW": (g.t(), x),
         }
         for name, (p, q) in cases.items():
             a = min(per_call(lambda p=p, q=q: p @ q) for _ in range(3))
-            b = min(per_call(lambda p=p, q=q: linear(p, q.t())) for _ in range(3))
+            b = min(per_call(lambda p=p, q=q: mm(p, q)) for _ in range(3))
             rows.append({"shape": [m, k, n], "product": name, "mkl_us": a * 1e6,
                          "onednn_us": b * 1e6, "mkl_over_onednn": a / b})  # fmt: skip
     return rows

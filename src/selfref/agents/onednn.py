@@ -85,7 +85,7 @@ def _transposed_pays(a: Tensor, b: Tensor) -> bool:
     must be contiguous, so `linear(a, bᵀ)` copies a non-contiguous a (m·k values) and the
     transposed form a non-contiguous bᵀ (n·k). A weight gradient gᵀ·x is both: copying the
     narrower of g and x (quadruped's first layer: x, 78 wide, not g, 256) took 113 µs against
-    209 (`benchmarks/onednn_update.py`'s shapes, 2 threads)."""
+    209 at 2 threads on the reference VM (`benchmarks/onednn_update.py` times dW this way)."""
     (m, k), n = a.shape, b.shape[1]
     copy_a = 0 if a.is_contiguous() else m * k
     copy_bt = 0 if b.t().is_contiguous() else n * k
@@ -101,6 +101,14 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     if not torch.compiler.is_compiling() and _routed(x, weight, rows, x.shape[-1], weight.shape[0]):
         return _Linear.apply(x, weight, bias)
     return F.linear(x, weight, bias)
+
+
+def mm(a: Tensor, b: Tensor) -> Tensor:
+    """a @ b (2-D) through `linear`, in whichever orientation copies less (`_transposed_pays`):
+    a weight gradient gᵀ·x."""
+    if _transposed_pays(a, b):
+        return linear(b.t(), a).t()
+    return linear(a, b.t())
 
 
 def addmm(bias: Tensor | None, a: Tensor, b: Tensor, onednn: bool) -> Tensor:
@@ -135,11 +143,7 @@ class _Linear(torch.autograd.Function):
         if needs[0]:
             gx = linear(g2, weight.t()).view(x.shape)
         if needs[1]:
-            x2 = x.reshape(-1, x.shape[-1])
-            if _transposed_pays(g2.t(), x2):
-                gw = linear(x2.t(), g2.t()).t()
-            else:
-                gw = linear(g2.t(), x2.t())
+            gw = mm(g2.t(), x.reshape(-1, x.shape[-1]))
         if ctx.has_bias and needs[2]:
             gb = g2.sum(dim=0)
         return gx, gw, gb
