@@ -7,6 +7,8 @@ so a silent fallback to MKL cannot pass), and `DDPG.update` on an identical twin
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +87,18 @@ def test_a_weight_gradient_copies_the_narrower_of_its_two_operands(k, n, copied)
     shapes = [tuple(e.input_shapes[0]) for e in prof.events() if e.name == "aten::copy_"]
     assert shapes == [copied]
     torch.testing.assert_close(gw.double(), g.double().t() @ x.double(), rtol=1e-5, atol=1e-3)
+
+
+def test_the_module_survives_a_reload():
+    """A notebook's autoreload runs the module again: its ops are not defined twice (which
+    raises) and still compute. In a fresh interpreter, not to replace this one's classes."""
+    code = (
+        "import importlib, torch; import selfref.agents.onednn as m; importlib.reload(m); "
+        "x, w = torch.randn(64, 64), torch.randn(64, 64); "
+        "assert torch.allclose(m.linear(x, w), x @ w.t(), atol=1e-4); print('ok')"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
 
 
 def test_small_or_non_fp32_products_stay_with_pytorch_exactly():

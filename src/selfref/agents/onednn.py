@@ -36,10 +36,6 @@ from selfref.errors import ConfigError
 _MIN_MACS = 1 << 20
 _MIN_SIDE = 32
 
-_LIB = torch.library.Library("selfref", "DEF")  # the namespace of selfref's own ops
-_LIB.define("linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor")
-_LIB.define("linear_add(Tensor x, Tensor other, Tensor weight) -> Tensor")
-
 
 def available() -> bool:
     """Whether this PyTorch build has oneDNN (every official x86 and aarch64 wheel does)."""
@@ -55,18 +51,24 @@ def _onednn_linear_add(x: Tensor, other: Tensor, weight: Tensor) -> Tensor:
     return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight, None, "add")
 
 
-_LIB.impl("linear", _onednn_linear, "CPU")
-_LIB.impl("linear_add", _onednn_linear_add, "CPU")
-
-
-@torch.library.register_fake("selfref::linear", lib=_LIB)
-def _fake(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+def _fake(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     return x.new_empty((*x.shape[:-1], weight.shape[0]))
 
 
-@torch.library.register_fake("selfref::linear_add", lib=_LIB)
 def _fake_add(x: Tensor, other: Tensor, weight: Tensor) -> Tensor:
     return x.new_empty((*x.shape[:-1], weight.shape[0]))
+
+
+# selfref's own ops, registered once per process: `importlib.reload` (a notebook's autoreload)
+# runs this module again, and a second definition of the namespace would raise.
+if not hasattr(torch.ops.selfref, "linear_add"):
+    _LIB = torch.library.Library("selfref", "DEF")
+    _LIB.define("linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor")
+    _LIB.define("linear_add(Tensor x, Tensor other, Tensor weight) -> Tensor")
+    _LIB.impl("linear", _onednn_linear, "CPU")
+    _LIB.impl("linear_add", _onednn_linear_add, "CPU")
+    torch.library.register_fake("selfref::linear", _fake, lib=_LIB)
+    torch.library.register_fake("selfref::linear_add", _fake_add, lib=_LIB)
 
 
 def _routed(a: Tensor, b: Tensor, m: int, k: int, n: int) -> bool:
