@@ -104,15 +104,9 @@ def test_vs_urlb_runs_each_variant_with_its_settings(
 
 
 def test_update_profile_sums_the_time_by_the_library_that_ran() -> None:
-    import torch
-
     update_profile = importlib.import_module("update_profile")
-    threads = torch.get_num_threads()
-    try:
-        dnnl = update_profile.profile_update("walker", False, False, True, updates=2)
-        blas = update_profile.profile_update("walker", False, False, False, updates=2)
-    finally:
-        torch.set_num_threads(threads)
+    dnnl = update_profile.profile_update("walker", False, False, True, updates=2)
+    blas = update_profile.profile_update("walker", False, False, False, updates=2)
     assert dnnl["by_kind_ms"]["onednn products"] > 0 and dnnl["profiled_ms"] > 0
     assert "onednn products" not in blas["by_kind_ms"]
     assert blas["by_kind_ms"]["MKL products (mm, addmm)"] > 0

@@ -73,27 +73,39 @@ def test_a_large_product_runs_in_onednn_and_equals_the_float64_product(shape, bi
         torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-3)
 
 
-@pytest.mark.parametrize(("k", "n", "copied"), [(78, 256, (78, 512)), (512, 256, (256, 512))])
-def test_a_weight_gradient_copies_the_narrower_of_its_two_operands(k, n, copied):
+@pytest.mark.parametrize(
+    ("k", "n", "copied"),
+    [
+        (78, 256, [(78, 512), (256, 78)]),  # xᵀ for oneDNN, then (xᵀg)ᵀ into w's layout
+        (512, 256, [(256, 512)]),  # gᵀ for oneDNN: the transposed form would copy more
+    ],
+)
+def test_a_weight_gradient_copies_the_fewest_values(k, n, copied):
     """dW = gᵀ·x over a batch of 512: oneDNN needs its input contiguous, and gᵀ and xᵀ both
-    are not, so one of g (512×n) and x (512×k) is copied transposed: the narrower one."""
+    are not. Either gᵀ (n×512) is copied, or xᵀ (k×512) and then the transposed result back
+    into the weight's layout (n×k) when the gradient is accumulated: whichever is fewer values.
+    The profiler shows which copies ran; the gradient is checked against float64."""
     g, x = torch.randn(512, n), torch.randn(512, k)
-    assert onednn._transposed_pays(g.t(), x) == (k < n)
-    assert not onednn._transposed_pays(g.t().contiguous(), x)  # nothing to copy that way
     w = torch.randn(n, k, requires_grad=True)
     y = linear(x, w)
     with torch.profiler.profile(record_shapes=True) as prof:
-        (gw,) = torch.autograd.grad(y, w, g)
+        y.backward(g)
     shapes = [tuple(e.input_shapes[0]) for e in prof.events() if e.name == "aten::copy_"]
-    assert shapes == [copied]
-    torch.testing.assert_close(gw.double(), g.double().t() @ x.double(), rtol=1e-5, atol=1e-3)
+    assert shapes == copied
+    assert w.grad is not None
+    torch.testing.assert_close(w.grad.double(), g.double().t() @ x.double(), rtol=1e-5, atol=1e-3)
 
 
 def test_the_module_survives_a_reload():
     """A notebook's autoreload runs the module again: its ops are not defined twice (which
     raises) and still compute. In a fresh interpreter, not to replace this one's classes."""
     code = (
-        "import importlib, torch; import selfref.agents.onednn as m; importlib.reload(m); "
+        # the namespace as an earlier version left it: defined, with `linear` alone
+        "import importlib, torch; lib = torch.library.Library('selfref', 'DEF'); "
+        "lib.define('linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor'); "
+        "lib.impl('linear', lambda x, w, b: torch.nn.functional.linear(x, w, b), 'CPU'); "
+        "import selfref.agents.onednn as m; importlib.reload(m); "
+        "assert hasattr(torch.ops.selfref, 'linear_add'); "
         "x, w = torch.randn(64, 64), torch.randn(64, 64); "
         "assert torch.allclose(m.linear(x, w), x @ w.t(), atol=1e-4); print('ok')"
     )

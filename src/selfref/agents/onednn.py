@@ -59,16 +59,22 @@ def _fake_add(x: Tensor, other: Tensor, weight: Tensor) -> Tensor:
     return x.new_empty((*x.shape[:-1], weight.shape[0]))
 
 
-# selfref's own ops, registered once per process: `importlib.reload` (a notebook's autoreload)
-# runs this module again, and a second definition of the namespace would raise.
-if not hasattr(torch.ops.selfref, "linear_add"):
-    _LIB = torch.library.Library("selfref", "DEF")
-    _LIB.define("linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor")
-    _LIB.define("linear_add(Tensor x, Tensor other, Tensor weight) -> Tensor")
-    _LIB.impl("linear", _onednn_linear, "CPU")
-    _LIB.impl("linear_add", _onednn_linear_add, "CPU")
-    torch.library.register_fake("selfref::linear", _fake, lib=_LIB)
-    torch.library.register_fake("selfref::linear_add", _fake_add, lib=_LIB)
+# selfref's own ops, each registered once per process: `importlib.reload` (a notebook's
+# autoreload, perhaps of a newer version with more ops) runs this module again, and defining an
+# op twice raises.
+# A Library unregisters its ops when collected: the list outlives a reload.
+_LIBS: list[torch.library.Library] = globals().get("_LIBS", [])
+for _name, _schema, _impl, _fake_impl in (
+    ("linear", "(Tensor x, Tensor weight, Tensor? bias) -> Tensor", _onednn_linear, _fake),
+    ("linear_add", "(Tensor x, Tensor other, Tensor weight) -> Tensor", _onednn_linear_add,
+     _fake_add),
+):  # fmt: skip
+    if not hasattr(torch.ops.selfref, _name):
+        _lib = torch.library.Library("selfref", "FRAGMENT")
+        _lib.define(_name + _schema)
+        _lib.impl(_name, _impl, "CPU")
+        torch.library.register_fake(f"selfref::{_name}", _fake_impl, lib=_lib)
+        _LIBS.append(_lib)
 
 
 def _routed(a: Tensor, b: Tensor, m: int, k: int, n: int) -> bool:
@@ -84,13 +90,15 @@ def _routed(a: Tensor, b: Tensor, m: int, k: int, n: int) -> bool:
 
 def _transposed_pays(a: Tensor, b: Tensor) -> bool:
     """Whether a @ b is cheaper as (bᵀ @ aᵀ)ᵀ = `linear(bᵀ, a)ᵀ`: oneDNN's input (not its weight)
-    must be contiguous, so `linear(a, bᵀ)` copies a non-contiguous a (m·k values) and the
-    transposed form a non-contiguous bᵀ (n·k). A weight gradient gᵀ·x is both: copying the
-    narrower of g and x (quadruped's first layer: x, 78 wide, not g, 256) took 113 µs against
-    209 at 2 threads on the reference VM (`benchmarks/onednn_update.py` times dW this way)."""
+    must be contiguous, so `linear(a, bᵀ)` copies a non-contiguous a (m·k values), and the
+    transposed form a non-contiguous bᵀ (n·k) plus its transposed result back into row-major
+    order (m·n: a weight's gradient is accumulated, or read by the compiled graph, in the
+    weight's layout). A weight gradient gᵀ·x over a batch has both operands transposed: at
+    quadruped's first layer (256 × 78 over 512 rows) the transposed form copies 40k + 20k values
+    against 131k."""
     (m, k), n = a.shape, b.shape[1]
     copy_a = 0 if a.is_contiguous() else m * k
-    copy_bt = 0 if b.t().is_contiguous() else n * k
+    copy_bt = (0 if b.t().is_contiguous() else n * k) + m * n
     return copy_bt < copy_a
 
 
