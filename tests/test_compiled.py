@@ -19,7 +19,7 @@ from test_sr import fill_replay, sr_agent, sr_cfg
 from test_workspace import finetune, pretrain
 
 from selfref.agents import make_agent
-from selfref.agents.compiled import CompiledUpdate, check_compile
+from selfref.agents.compiled import CompiledUpdate, adam_, check_compile
 from selfref.agents.ddpg import DDPG
 from selfref.errors import ConfigError
 from selfref.replay import ReplayBuffer
@@ -260,3 +260,26 @@ def test_a_compiled_pretraining_and_finetuning_run_end_to_end(tmp_path: Path, ti
     run = finetune(tmp_path, tiny, compile="true")
     run.run()
     assert run.agent.compiled is not None and (run.run_dir / "result.json").exists()
+
+
+@pytest.mark.parametrize("betas", [(0.9, 0.999), (0.0, 0.99)])
+def test_adam_is_torch_adam(betas):
+    """`adam_` (bias corrections as exp(t·log β), all parameters at once) against
+    torch.optim.Adam over enough steps for the corrections to matter early and fade late."""
+    torch.manual_seed(0)
+    shapes = [(7, 5), (5,), (3, 4, 2)]
+    ref = [torch.randn(s, requires_grad=True) for s in shapes]
+    ours = {str(i): p.detach().clone() for i, p in enumerate(ref)}
+    opt = torch.optim.Adam(ref, lr=1e-2, betas=betas, eps=1e-8)
+    moments = ([torch.zeros(s) for s in shapes], [torch.zeros(s) for s in shapes],
+               [torch.zeros(()) for _ in shapes])  # fmt: skip
+    for _ in range(300):
+        grads = [torch.randn(s) for s in shapes]
+        for p, g in zip(ref, grads, strict=True):
+            p.grad = g.clone()
+        opt.step()
+        adam_(ours, dict(zip(ours, grads, strict=True)), moments, (1e-2, *betas, 1e-8))
+    for i, p in enumerate(ref):
+        torch.testing.assert_close(ours[str(i)], p.detach(), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(moments[1][i], opt.state[p]["exp_avg_sq"])
+    assert all(t.item() == 300 for t in moments[2])

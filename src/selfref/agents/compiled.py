@@ -29,6 +29,7 @@ methods (their updates are not written functionally yet) are refused (`check_com
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -139,18 +140,30 @@ def _hyper(opt: torch.optim.Optimizer) -> tuple[float, float, float, float]:
 
 
 def adam_(params: Params, grads: Params, moments: Moments, hyper: tuple[float, ...]) -> None:
-    """`torch.optim.Adam`'s step (no weight decay, amsgrad or maximize), in place."""
+    """`torch.optim.Adam`'s step (no weight decay, amsgrad or maximize), in place.
+
+    The bias corrections are computed for all parameters at once, as exp(t·log β): written as
+    β**t per parameter, inductor inlines the scalar powers into every parameter's loop and
+    recomputes them for each vector of 16 (half of Adam's time at 1 ns a parameter); a shared
+    tensor with an exp in it is computed once (inductor's reuse rule) and only loaded."""
     lr, b1, b2, eps = hyper
     exp_avg, exp_avg_sq, steps = moments
-    for p, g, m, v, t in zip(params.values(), grads.values(), exp_avg, exp_avg_sq, steps,
-                             strict=True):  # fmt: skip
-        t.add_(1)
+    torch._foreach_add_(steps, 1)
+    t = torch.stack(steps)
+    step_size = lr / _bias_correction(b1, t)
+    bias2_sqrt = _bias_correction(b2, t).sqrt()
+    for i, (p, g, m, v) in enumerate(
+        zip(params.values(), grads.values(), exp_avg, exp_avg_sq, strict=True)
+    ):
         m.lerp_(g, 1 - b1)
         v.mul_(b2).addcmul_(g, g, value=1 - b2)
-        bias1 = 1 - b1**t
-        bias2 = 1 - b2**t
-        denom = (v.sqrt() / bias2.sqrt()).add_(eps)
-        p.sub_(m / denom * (lr / bias1))
+        denom = (v.sqrt() / bias2_sqrt[i]).add_(eps)
+        p.sub_(m / denom * step_size[i])
+
+
+def _bias_correction(beta: float, t: Tensor) -> Tensor:
+    """1 − β**t for step counts t (β = 0, allowed by Adam, gives ones)."""
+    return 1 - torch.exp(t * math.log(beta)) if beta > 0 else torch.ones_like(t)
 
 
 def _clipped(noise: Tensor, std: Tensor, clip: float) -> Tensor:

@@ -174,14 +174,28 @@ def mix(
     x: Tensor, refs: Tensor, query: Tensor, query_bias: Tensor, traj_len: int, onednn: bool = False
 ) -> Tensor:
     """The attention itself, for G heads (of one aggregator or several side by side): per head
-    [Σ_j α_j s_j, β] with β the attention mass of each step index, (B, G, obs + D)."""
+    [Σ_j α_j s_j, β] with β the attention mass of each step index, (B, G, obs + D).
+
+    Token j's time bias q·T_{t(j)} and each step's β go through `step_matrix` (a product with
+    a one-hot (D, k·D) matrix), not through a view with D innermost: the softmax is then one
+    contiguous row per head, which the compiler vectorises (with the time bias read at j mod D
+    its kernels took ≈ 4 ns an element on a CPU, `benchmarks/update_profile.py`)."""
     b, n, obs = refs.shape
     qk = addmm(query_bias, x, query, onednn).view(b, -1, obs + traj_len)  # (B, G, obs + D)
     g = qk.shape[1]
-    scores = torch.bmm(qk[..., :obs], refs.transpose(1, 2)).view(b, g, -1, traj_len)
-    alpha = torch.softmax((scores + qk[..., None, obs:]).view(b, g, n), dim=-1)
+    steps = step_matrix(traj_len, n, refs)  # (D, n)
+    scores = torch.bmm(qk[..., :obs], refs.transpose(1, 2))  # (B, G, n)
+    time_bias = (qk[..., obs:].reshape(b * g, traj_len) @ steps).view(b, g, n)
+    alpha = torch.softmax(scores + time_bias, dim=-1)
     mixed = torch.bmm(alpha, refs)  # (B, G, obs)
-    return torch.cat([mixed, alpha.view(b, g, -1, traj_len).sum(2)], dim=-1)
+    beta = (alpha.view(b * g, n) @ steps.T).view(b, g, traj_len)
+    return torch.cat([mixed, beta], dim=-1)
+
+
+def step_matrix(traj_len: int, n: int, like: Tensor) -> Tensor:
+    """(D, n) with a one at [t, j] where token j has step index t (j mod D: each key's D states
+    in time order), zeros elsewhere: q_time @ it is each token's time bias, α @ its transpose β."""
+    return torch.eye(traj_len, dtype=like.dtype, device=like.device).repeat(1, n // traj_len)
 
 
 def project_many(
