@@ -143,9 +143,10 @@ def adam_(params: Params, grads: Params, moments: Moments, hyper: tuple[float, .
     """`torch.optim.Adam`'s step (no weight decay, amsgrad or maximize), in place.
 
     The bias corrections are computed for all parameters at once, as exp(t·log β): written as
-    β**t per parameter, inductor inlines the scalar powers into every parameter's loop and
-    recomputes them for each vector of 16 (half of Adam's time at 1 ns a parameter); a shared
-    tensor with an exp in it is computed once (inductor's reuse rule) and only loaded."""
+    β**t per parameter, inductor inlines the two scalar powers into every parameter's loop and
+    recomputes them for each vector of 16 (compiled alone on the SR critic's 414k parameters,
+    one thread: 0.39 ms a step, 0.17 with this form); a tensor with an exp in it that several
+    loops read is computed once (inductor's reuse rule) and only loaded."""
     lr, b1, b2, eps = hyper
     exp_avg, exp_avg_sq, steps = moments
     torch._foreach_add_(steps, 1)
