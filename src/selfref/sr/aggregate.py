@@ -179,7 +179,7 @@ def mix(
     Token j's time bias q·T_{t(j)} and each step's β go through `step_matrix` (a product with
     a one-hot (D, k·D) matrix), not through a view with D innermost: the softmax is then one
     contiguous row per head, which the compiler vectorises (with the time bias read at j mod D
-    its kernels took ≈ 4 ns an element on a CPU, `benchmarks/update_profile.py`)."""
+    its softmax kernels took ≈ 4 ns an element on a CPU, by inductor's kernel profiler)."""
     b, n, obs = refs.shape
     qk = addmm(query_bias, x, query, onednn).view(b, -1, obs + traj_len)  # (B, G, obs + D)
     g = qk.shape[1]
