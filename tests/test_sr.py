@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from selfref.agents import METHODS
+from selfref.agents.ddpg import noisy_action
 from selfref.errors import ConfigError
 from selfref.replay import ReplayBuffer
 from selfref.sr import (
@@ -846,6 +847,39 @@ def test_the_actor_step_is_adams_on_the_actor_gradient(mode):
     assert any(k.startswith("aggregator.k_enc") for k in got)
     for k in want:
         torch.testing.assert_close(got[k], want[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
+def test_the_actor_gradient_is_the_textbook_one_with_separate_attentions():
+    """The actor's step computes its own u and the stepped critic's in one attention (heads side
+    by side); its gradient must be that of −min Q(s, π(s, u_actor), u_critic) with each u from
+    materialised attention (`scaled_dot_product_attention`) on its own, the critic's held
+    constant."""
+    agent = sr_agent("rnd", sr_cfg("query"), seed=1)
+    replay, _ = fill_replay(agent, 4, np.random.default_rng(5))
+    batch = replay.sample(32)
+    refs, _ = agent.extra.batch_inputs(batch)
+    agent.actor_opt.step = lambda: None  # keep the gradient, skip the step
+    step = 100
+    torch.manual_seed(7)
+    agent.update_actor(batch.obs, None, step, refs)
+    got = {n: p.grad.clone() for n, p in agent.actor.named_parameters()}
+
+    def u_term(net, weight):
+        agg = net.aggregator
+        return agg.out(agg.token_attention(batch.obs, refs)) @ weight
+
+    with torch.no_grad():
+        critic_term = u_term(agent.critic, agent.critic.heads.ref_weight)
+    torch.manual_seed(7)
+    mu = agent.actor(batch.obs, ref_term=u_term(agent.actor, agent.actor.ref_weight))
+    action = noisy_action(mu, agent.stddev(step), agent.stddev_clip)
+    q = agent.critic(batch.obs, action, ref_term=critic_term).min(dim=0).values
+    names, params = zip(*agent.actor.named_parameters(), strict=True)
+    want = torch.autograd.grad(-q.mean(), params, allow_unused=True)
+    assert any(n.startswith("aggregator.k_enc") for n in names)
+    for n, w in zip(names, want, strict=True):
+        w = torch.zeros_like(got[n]) if w is None else w
+        torch.testing.assert_close(got[n], w, atol=1e-6, rtol=1e-4, msg=n)
 
 
 # ------------------------------------------------------- 7. frozen critic aggregator in finetune

@@ -320,17 +320,22 @@ class CompiledUpdate:
         adam_(nets["critic"], grads, moments["critic"], _hyper(agent.critic_opt))
         critic = {k: v.detach() for k, v in nets["critic"].items()}  # the stepped critic
         # The critic's u for the actor's step: the one the critic step computed (before its
-        # optimiser step, `sr.reuse_critic_reference`) or, as by default, the stepped critic's.
+        # optimiser step, `sr.reuse_critic_reference`) or, as by default, the stepped critic's,
+        # in one attention with the actor's own (`DDPG.reference_terms`).
         reuse = agent.extra is not None and agent.extra.reuse_critic_term
-        if not reuse:
-            with torch.no_grad():
-                critic_term = critic_reference(critic)
 
         def actor_loss(p: Params) -> Tensor:
-            a = functional_call(agent.actor, p, (obs, None, refs))
+            actor_term, critic_term_ = None, critic_term
+            if refs is not None and not reuse:
+                actor_term, critic_term_ = _call(
+                    bound, {"actor": p, "critic": critic},
+                    agent.reference_terms, obs, None, refs, agent.critic,
+                )  # type: ignore[misc]  # fmt: skip
+                critic_term_ = critic_term_.detach()
+            a = functional_call(agent.actor, p, (obs, None, refs), {"ref_term": actor_term})
             a = a + _clipped(actor_noise, std, clip)
             a = a - a.detach() + a.detach().clamp(-1.0, 1.0)  # straight through, as noisy_action
-            q = functional_call(agent.critic, critic, (obs, a), {"ref_term": critic_term})
+            q = functional_call(agent.critic, critic, (obs, a), {"ref_term": critic_term_})
             return -q.min(dim=0).values.mean()
 
         grads, loss_a = grad_and_value(actor_loss)(nets["actor"])

@@ -332,25 +332,28 @@ class DDPG:
         soft_update(self.critic_target, self.critic, self.critic_target_tau)
         return metrics
 
+    def reference_terms(
+        self, obs: Tensor, skill: Tensor | None, refs: Tensor | None, critic: Critic
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """The actor's and `critic`'s extra-input terms at `obs` (the target critic's at the next
+        state, the stepped critic's for the actor's step). Both modules read [obs, skill] and the
+        same inputs, so the add-on may compute them together (SR: one attention with their heads
+        side by side, `ExtraInput.project_many`: the retrieved states are read once)."""
+        actor_agg, critic_agg = self.actor.aggregator, critic.aggregator
+        wa, wc = self.actor.ref_weight, critic.heads.ref_weight
+        if refs is None or actor_agg is None or critic_agg is None or wa is None or wc is None:
+            return self.actor.reference(obs, skill, refs), critic.reference(obs, skill, refs)
+        assert self.extra is not None
+        actor_term, critic_term = self.extra.project_many(
+            _cat(obs, skill), refs, [(actor_agg, wa), (critic_agg, wc)]
+        )
+        return actor_term, critic_term
+
     def next_reference_terms(
         self, next_obs: Tensor, skill: Tensor | None, next_refs: Tensor | None
     ) -> tuple[Tensor | None, Tensor | None]:
-        """The actor's and the target critic's extra-input terms for the next state. Both
-        modules read [s', skill] and the same inputs, so the add-on may compute them together
-        (SR: one attention with their heads side by side, `ExtraInput.project_many`)."""
-        actor_agg, target_agg = self.actor.aggregator, self.critic_target.aggregator
-        wa, wt = self.actor.ref_weight, self.critic_target.heads.ref_weight
-        if next_refs is None or actor_agg is None or target_agg is None or wa is None or wt is None:
-            return (
-                self.actor.reference(next_obs, skill, next_refs),
-                self.critic_target.reference(next_obs, skill, next_refs),
-            )
-        assert self.extra is not None
-        x = _cat(next_obs, skill)
-        actor_term, target_term = self.extra.project_many(
-            x, next_refs, [(actor_agg, wa), (target_agg, wt)]
-        )
-        return actor_term, target_term
+        """The actor's and the target critic's extra-input terms for the next state."""
+        return self.reference_terms(next_obs, skill, next_refs, self.critic_target)
 
     def update_critic(
         self,
@@ -389,14 +392,17 @@ class DDPG:
     def update_actor(
         self, obs: Tensor, skill: Tensor | None, step: int, refs: Tensor | None = None
     ) -> dict[str, float]:
-        action = noisy_action(self.actor(obs, skill, refs), self.stddev(step), self.stddev_clip)
         # The critic's u does not depend on the action, so no gradient reaches the actor through
-        # it: its contribution is a constant here. `sr.reuse_critic_reference` takes the one the
-        # critic update computed (before the critic's optimiser step) instead of recomputing it.
+        # it: its contribution is a constant here, the stepped critic's, computed in one
+        # attention with the actor's own. `sr.reuse_critic_reference` takes the one the critic
+        # update computed (before the critic's optimiser step) instead of recomputing it.
         ref_term, self._critic_ref_term = self._critic_ref_term, None
+        actor_term = None
         if ref_term is None:
-            with torch.no_grad():
-                ref_term = self.critic.reference(obs, skill, refs)
+            actor_term, ref_term = self.reference_terms(obs, skill, refs, self.critic)
+            ref_term = None if ref_term is None else ref_term.detach()
+        mu = self.actor(obs, skill, refs, ref_term=actor_term)
+        action = noisy_action(mu, self.stddev(step), self.stddev_clip)
         q = self.critic(obs, action, skill, ref_term=ref_term).min(dim=0).values
         loss = -q.mean()
         # Gradients for the actor only: autograd skips the critic's weight gradients entirely.
