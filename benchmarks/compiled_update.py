@@ -78,7 +78,7 @@ def same_step(
     compiled.compile_update()
     if mode is not None or threads is not None:  # other than compile=true's default
         options = {
-            **inductor_options(sr),
+            **inductor_options(),
             **({} if threads is None else {"cpp.threads": threads}),
         }
         compiled.compiled = CompiledUpdate(

@@ -49,16 +49,18 @@ if TYPE_CHECKING:
 COMPILABLE = ("ddpg", "rnd")
 
 
-def inductor_options(sr: bool, onednn: bool = False) -> dict[str, Any]:
-    """With SR, inductor's own CPU kernels run on one thread: the attention puts many small
-    generated loops between MKL's multi-threaded products, and their OpenMP pool fights MKL's for
-    the cores (an SR update on 2 cores: 63 ms with inductor's threads, 38.5 ms with one, eager
-    42 ms). Without SR the loops are few and large, and inductor's threads pay (RND: 0.79–0.81
-    of eager with them, 0.93–1.03 with one). `benchmarks/compiled_update.py [--sr]`.
+def inductor_options(onednn: bool = False) -> dict[str, Any]:
+    """Inductor's own CPU kernels keep all of torch's threads. Until the attention's softmax ran
+    as one contiguous row per head (`selfref.sr.aggregate.mix`), its small generated loops ran
+    better on one thread between the multi-threaded products (an SR update at walker, 2 cores:
+    63 ms with two, 38.5 with one, 2026-12-24); with today's kernels two threads pay with SR too
+    (in-process interleaved, 2 cores, 2026-12-25: quadruped 39.4 → 36.7 ms faster in 14 of 16
+    rounds, walker 22.8 → 22.0 in 11 of 16 with `cpu_matmul=onednn`; 49.0 → 45.8 and 32.6 → 30.5
+    with MKL's products), as they did without SR (RND: 0.79–0.81 of eager with them, 0.93–1.03
+    with one). `benchmarks/compiled_update.py [--sr] [--inductor-threads N]`.
     With `onednn` (`cpu_matmul=onednn`), the graph's products go to oneDNN
-    (`selfref.agents.onednn.RouteProducts`); with SR its kernels' one thread still pays there
-    (an SR update at quadruped: 45 ms with one, 81 ms with two; walker 29 against 43)."""
-    options: dict[str, Any] = {"cpp.threads": 1} if sr else {}
+    (`selfref.agents.onednn.RouteProducts`)."""
+    options: dict[str, Any] = {}
     if onednn:
         from selfref.agents.onednn import RouteProducts
 
@@ -192,7 +194,7 @@ class CompiledUpdate:
         self.agent = agent
         self.rnd: RND | None = agent.method  # type: ignore[assignment]
         self.bound = _Bound(actor=agent.actor, critic=agent.critic, target=agent.critic_target)
-        options = inductor_options(agent.extra is not None, agent.onednn)
+        options = inductor_options(agent.onednn)
         compile_ = compiler or (lambda f: torch.compile(f, fullgraph=True, options=options))
         self._pretrain = compile_(self._pretrain_step)
         self._finetune = compile_(self._finetune_step)
