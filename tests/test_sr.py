@@ -708,17 +708,15 @@ def test_mlp_encoder_equals_textbook_attention():
     torch.testing.assert_close(agg(x, refs), hand_attention(agg, x, refs), atol=1e-10, rtol=0)
 
 
-@pytest.mark.parametrize("batch", [1, 9, 100])  # acting-sized and update-sized batches
+@pytest.mark.parametrize("batch", [9, 100])  # acting-sized and update-sized batches
 @pytest.mark.parametrize("encoder", ["linear", "mlp"])
 @pytest.mark.parametrize("out_proj", [True, False])
 def test_project_equals_u_times_the_consuming_weight(encoder, out_proj, batch):
     """`project(x, refs, W)` (u's contribution to the next layer, without forming u when
-    folding pays: at batch 100 here, not at 9; the query side folded at 100, not at 1 or 9)."""
+    folding pays: at batch 100 here, not at 9)."""
     agg = _aggregator(encoder, out_proj)
     if out_proj:
         assert agg.fold_pays(100, 8) and not agg.fold_pays(9, 8)
-    if encoder == "linear":  # by the multiply-adds: 672 + 168·B folded, 180·B from q
-        assert agg.query_fold_pays(100) and not agg.query_fold_pays(9)
     x, refs = _refs(b=batch)
     g = torch.Generator().manual_seed(2)
     w2 = torch.randn(12, 8, generator=g, dtype=torch.float64)
@@ -728,8 +726,7 @@ def test_project_equals_u_times_the_consuming_weight(encoder, out_proj, batch):
     torch.testing.assert_close(agg.project(x, refs, w3), u @ w3, atol=1e-10, rtol=0)
     if encoder == "linear":  # the folded form itself, whether or not project chooses it
         f = agg.fold(w2)
-        qk = (x @ f.query + f.query_bias).view(batch, agg.heads, -1)
-        z = mix(qk, refs, agg.traj_len).flatten(1)
+        z = mix(x, refs, f.query, f.query_bias, agg.traj_len).flatten(1)
         torch.testing.assert_close(z @ f.value + f.value_bias, u @ w2, atol=1e-10, rtol=0)
     # Same gradients as the materialised computation.
     params = list(agg.parameters())

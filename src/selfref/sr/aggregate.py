@@ -18,11 +18,10 @@ O(obs_dim) per head instead of O(U): the same function as materialised attention
 it against `F.scaled_dot_product_attention`), computed in the order that is cheap for small
 states. Both ends are linear in the parameters, so they fold (`Folded`): the query side into
 one (in_dim → H·(obs + D)) map, the value side, with the output projection and the consumer's
-weight, into one (H·(obs + D) → out) map, each where it is fewer multiply-adds (a replay
-batch; acting forms q and u: `query_fold_pays`, `fold_pays`). `project_many` then evaluates
-several aggregators that attend from the same input to the same states (the actor's and the
-target critic's, on the next state; the actor's and the stepped critic's in the actor's step)
-as one attention with their heads side by side.
+weight, into one (H·(obs + D) → out) map. `project_many` then evaluates several aggregators
+that attend from the same input to the same states (the actor's and the target critic's, on
+the next state; the actor's and the stepped critic's in the actor's step) as one attention with
+their heads side by side.
 
 `encoder="mlp"` gives K/V encoders with a hidden layer, computed token by token.
 """
@@ -97,7 +96,8 @@ class Aggregator(ExtraModule):
         """x: (B, in_dim) attention-query input; refs: (B, k·D, obs_dim) retrieved states, each
         key's D states in time order → u: (B, U)."""
         if self.encoder == "linear":
-            return self._u(mix(self.head_queries(x), refs, self.traj_len))
+            query, query_bias = self._query_fold()
+            return self._u(mix(x, refs, query, query_bias, self.traj_len, self.onednn))
         return self.out(self.token_attention(x, refs))
 
     def _u(self, z: Tensor) -> Tensor:
@@ -115,36 +115,15 @@ class Aggregator(ExtraModule):
         formed = batch * (e * self.head_dim + u * u * isinstance(self.out, nn.Linear) + u * out)
         return folded < formed
 
-    def query_fold_pays(self, batch: int) -> bool:
-        """Whether folding the query side into one (in → H·(obs + D)) map takes fewer
-        multiply-adds than computing q first for `batch` rows: for a replay batch, not for one
-        row (acting, where the fold alone is ≈ 40× the work)."""
-        e, u, i = self.heads * (self.obs_dim + self.traj_len), self.ref_dim, self.q_enc.in_features
-        return i * u * (e // self.heads) + batch * i * e < batch * (i * u + u * (e // self.heads))
-
-    def head_queries(self, x: Tensor) -> Tensor:
-        """Each head's [W_{k,h}ᵀ q_h, T_h q_h] / √dh: (B, H, obs + D), by the query fold or
-        from q = QEncoder(x), whichever is cheaper for x's rows (the same function)."""
-        if self.query_fold_pays(x.shape[0]):
-            query, query_bias = self._query_fold()
-            return addmm(query_bias, x, query, self.onednn).view(x.shape[0], self.heads, -1)
-        q = addmm(self.q_enc.bias, x, self.q_enc.weight.T, self.onednn)
-        return torch.einsum("bhd,hde->bhe", q.view(-1, self.heads, self.head_dim), self._keys())
-
-    def _keys(self) -> Tensor:
-        """[W_{k,h} | T_hᵀ] / √dh per head: (H, dh, obs + D)."""
-        h, dh = self.heads, self.head_dim
-        k_enc: nn.Linear = self.k_enc  # type: ignore[assignment]
-        return torch.cat(
-            [k_enc.weight.view(h, dh, self.obs_dim), self.time.view(-1, h, dh).permute(1, 2, 0)],
-            dim=2,
-        ) * (1.0 / math.sqrt(dh))
-
     def _query_fold(self) -> tuple[Tensor, Tensor]:
         """Per head, x ↦ [W_{k,h}ᵀ q_h, T_h q_h] / √dh as one linear map: (in, H·(obs + D))."""
         h, dh = self.heads, self.head_dim
         q_enc: nn.Linear = self.q_enc
-        keys = self._keys()
+        k_enc: nn.Linear = self.k_enc  # type: ignore[assignment]
+        keys = torch.cat(  # [W_{k,h} | T_hᵀ] per head: (H, dh, obs + D)
+            [k_enc.weight.view(h, dh, self.obs_dim), self.time.view(-1, h, dh).permute(1, 2, 0)],
+            dim=2,
+        ) * (1.0 / math.sqrt(dh))
         query = torch.einsum("hdi,hde->ihe", q_enc.weight.view(h, dh, -1), keys).flatten(1)
         query_bias = torch.einsum("hd,hde->he", q_enc.bias.view(h, dh), keys).flatten()
         return query, query_bias
@@ -192,16 +171,18 @@ class Aggregator(ExtraModule):
         return u.reshape(b, self.ref_dim)
 
 
-def mix(qk: Tensor, refs: Tensor, traj_len: int) -> Tensor:
-    """The attention itself, for G heads (of one aggregator or several side by side), from each
-    head's [W_kᵀ q, T q] / √dh, qk (B, G, obs + D): per head [Σ_j α_j s_j, β] with β the
-    attention mass of each step index, (B, G, obs + D).
+def mix(
+    x: Tensor, refs: Tensor, query: Tensor, query_bias: Tensor, traj_len: int, onednn: bool = False
+) -> Tensor:
+    """The attention itself, for G heads (of one aggregator or several side by side): per head
+    [Σ_j α_j s_j, β] with β the attention mass of each step index, (B, G, obs + D).
 
     Token j's time bias q·T_{t(j)} and each step's β go through `step_matrix` (a product with
     a one-hot (D, k·D) matrix), not through a view with D innermost: the softmax is then one
     contiguous row per head, which the compiler vectorises (with the time bias read at j mod D
     its softmax kernels took ≈ 4 ns an element on a CPU, by inductor's kernel profiler)."""
     b, n, obs = refs.shape
+    qk = addmm(query_bias, x, query, onednn).view(b, -1, obs + traj_len)  # (B, G, obs + D)
     g = qk.shape[1]
     steps = step_matrix(traj_len, n, refs)  # (D, n)
     scores = torch.bmm(qk[..., :obs], refs.transpose(1, 2))  # (B, G, n)
@@ -242,14 +223,14 @@ def project_many(
         agg.fold(consumers[i][1]) if agg.fold_pays(b, consumers[i][1].shape[-1]) else None
         for i, agg in zip(linear, aggs, strict=True)
     ]
-    onednn, obs = aggs[0].onednn, refs.shape[-1]
-    if all(f is not None for f in folds):  # a replay batch: one product for all the queries
-        query = torch.cat([f.query for f in folds if f is not None], dim=1)
-        query_bias = torch.cat([f.query_bias for f in folds if f is not None])
-        qk = addmm(query_bias, x, query, onednn).view(b, -1, obs + aggs[0].traj_len)
-    else:
-        qk = torch.cat([agg.head_queries(x) for agg in aggs], dim=1)
-    z = mix(qk, refs, aggs[0].traj_len)  # (B, Σ heads, obs + D)
+    qf = [
+        (f.query, f.query_bias) if f is not None else agg._query_fold()
+        for f, agg in zip(folds, aggs, strict=True)
+    ]
+    query = torch.cat([q for q, _ in qf], dim=1)
+    query_bias = torch.cat([c for _, c in qf])
+    onednn = aggs[0].onednn
+    z = mix(x, refs, query, query_bias, aggs[0].traj_len, onednn)  # (B, Σ heads, obs + D)
     start = 0
     for i, agg, f in zip(linear, aggs, folds, strict=True):
         part = z[:, start : start + agg.heads]
