@@ -337,7 +337,7 @@ def test_the_grid_is_the_sweeps_and_its_runs_are_the_plans() -> None:
     """`selfref maze` runs the `maze` sweep grid: `selfref sweep maze` with the same overrides
     plans the same runs, and each run's config is what the maze asks for."""
     plan = maze.Plan(seeds=2, frames=2000, finetune_frames=1000, extra=["sr.k=5"])
-    grid = maze.sweep.plan(maze.GRID, plan.sweep_overrides())
+    grid = maze.sweep.plan(maze.SWEEP_GRID, plan.sweep_overrides())
     assert [r.phase for r in grid.runs] == ["pretrain"] * 4 + ["finetune"]
     cfg = maze.compose("pretrain", list(grid.runs[1].overrides))
     assert (cfg.agent.name, cfg.domain, cfg.seed, cfg.sr.enabled) == ("apt", maze.DOMAIN, 0, True)
@@ -357,7 +357,7 @@ def test_configs_compose_from_several_threads_at_once() -> None:
     """`--workers N` composes each run's config in its own thread; Hydra's compose API has one
     global instance, which refuses a second initialisation while the first is open."""
     overrides = list(
-        maze.sweep.plan(maze.GRID, maze.Plan(seeds=1).sweep_overrides()).runs[1].overrides
+        maze.sweep.plan(maze.SWEEP_GRID, maze.Plan(seeds=1).sweep_overrides()).runs[1].overrides
     )
     want = OmegaConf.to_container(maze.compose("pretrain", overrides))
     with ThreadPoolExecutor(max_workers=4) as pool:

@@ -123,7 +123,7 @@ def _override_error(exc: BaseException, context: str) -> ConfigError:
     parent = getattr(cause, "object_type", None)
     if isinstance(cause, ConfigAttributeError | ConfigKeyError) and key and is_dataclass(parent):
         known = ", ".join(sorted(f.name for f in fields(parent) if f.name != "name"))
-        owner = f" for agent={parent.name}" if key.startswith("agent.") else ""  # type: ignore[attr-defined]
+        owner = f" for agent={getattr(parent, 'name', '')}" if key.startswith("agent.") else ""
         return ConfigError(f"unknown setting {key}{owner}; valid keys: {known}")
     lines = str(exc).strip().splitlines()
     hint = f" {lines[1]}" if len(lines) > 1 and lines[1].startswith("To append") else ""

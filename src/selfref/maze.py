@@ -26,7 +26,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import matplotlib
 
@@ -615,15 +615,17 @@ class Plan:
         ]
 
 
-#: The sweep grid of this experiment: configs/experiment/maze_{pretrain,finetune}.yaml.
-GRID = "maze"
+#: The sweep grid of this experiment: configs/experiment/maze_{pretrain,finetune}.yaml (not
+#: `GRID`, the coverage grid's cells per side).
+SWEEP_GRID = "maze"
 
 
 def _same_run(run_dir: Path, cfg: DictConfig) -> None:
     saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     want = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(saved, dict) and isinstance(want, dict)
-    differ = changed_settings(saved, want)  # a finished run is reused only if it is this one
+    # a finished run is reused only if it is this one
+    differ = changed_settings(cast(dict[str, Any], saved), cast(dict[str, Any], want))
     if differ:
         raise ConfigError(
             f"{run_dir} holds a finished run with other settings ({'; '.join(differ)}); "
@@ -695,7 +697,7 @@ def run_all(
     finished run is reused if its settings are these (refused otherwise). Each pretraining
     run's visited positions are written beside its summary (`visited.npz`). Returns the
     pretraining run directories by (sr, seed) and the finetuning one."""
-    grid = sweep.plan(GRID, plan.sweep_overrides())
+    grid = sweep.plan(SWEEP_GRID, plan.sweep_overrides())
     for run in grid.runs:
         if run.done:
             _same_run(run.run_dir, compose(run.phase, list(run.overrides)))
@@ -815,7 +817,7 @@ def run(plan: Plan) -> dict[str, list[Path]]:
 
     plan.validate()
     # Refuse bad pass-through overrides before the first hour of training, not after it.
-    grid = sweep.plan(GRID, plan.sweep_overrides())
+    grid = sweep.plan(SWEEP_GRID, plan.sweep_overrides())
     for run in grid.runs[:2]:  # one without SR, one with
         probe = compose("pretrain", list(run.overrides))
         Workspace(probe, probe.run_dir)  # checks the config; builds nothing

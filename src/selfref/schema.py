@@ -18,7 +18,7 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
-from typing import Any, ClassVar, Optional
+from typing import Any, ClassVar, Optional, cast
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
@@ -299,7 +299,9 @@ class SRConfig:
         """The tag of the pretraining run whose snapshot finetuning looks for: `tag` with the
         finetune-only settings at their defaults (a snapshot pretrained with one of them set is
         passed as `snapshot=<file>`)."""
-        defaults = {f.name: f.default for f in fields(self) if f.name in self.FINETUNE_ONLY}
+        defaults: dict[str, Any] = {
+            f.name: f.default for f in fields(self) if f.name in self.FINETUNE_ONLY
+        }
         return replace(self, **defaults).tag
 
     @property
@@ -666,8 +668,10 @@ def check(cfg: DictConfig) -> None:
 def method_config(agent: Any) -> MethodConfig:
     """The agent group as its method's config, checked: unknown keys (an old config.yaml's,
     or a typo) and values out of range are one line."""
-    settings = OmegaConf.to_container(agent) if OmegaConf.is_config(agent) else dict(agent)
-    name = settings.pop("name", None)  # type: ignore[union-attr]
+    settings = cast(
+        dict[str, Any], OmegaConf.to_container(agent) if OmegaConf.is_config(agent) else dict(agent)
+    )
+    name = settings.pop("name", None)
     if name not in METHOD_CONFIGS:
         valid = ", ".join(METHOD_CONFIGS)
         raise ConfigError(f"unknown agent {name!r}; valid choices: {valid}")

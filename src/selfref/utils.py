@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import numpy as np
 import torch
@@ -153,7 +153,7 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
         # Unbuffered: a failed write (a full disk) reaches torch.save as the OSError it is,
         # which it passes on, rather than as a zip writer's position mismatch.
         with os.fdopen(fd, "w+b", buffering=0) as f:
-            torch.save(obj, _WholeWrites(f))
+            torch.save(obj, cast(IO[bytes], _WholeWrites(f)))
             size = f.seek(0, os.SEEK_END)
             f.seek(size - 22)
             if f.read(4) != _EOCD:  # torch.save writes no comment: its record ends the file

@@ -333,6 +333,7 @@ class CompiledUpdate:
                     bound, {"actor": p, "critic": critic},
                     agent.reference_terms, obs, None, refs, agent.critic,
                 )  # type: ignore[misc]  # fmt: skip
+                assert critic_term_ is not None
                 critic_term_ = critic_term_.detach()
             a = functional_call(agent.actor, p, (obs, None, refs), {"ref_term": actor_term})
             a = a + _clipped(actor_noise, std, clip)

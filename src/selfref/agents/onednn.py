@@ -204,6 +204,7 @@ class RouteProducts(CustomGraphPass):
                     new.meta.update(node.meta)
                     new.meta["val"] = out_t.meta["val"].permute(1, 0)
                 else:
+                    args: tuple[Any, ...]
                     if add:
                         args, op = (a, bias, bt), torch.ops.selfref.linear_add.default
                     else:

@@ -154,14 +154,14 @@ def forgetting_curves(report: Report) -> dict[str, dict[str, Curve]]:
         runs["intr_return"].append(ret)
     curves: dict[str, dict[str, Curve]] = {}
     for label, measures in per.items():
-        for measure, runs in measures.items():
-            steps = sorted(set.intersection(*(set(run) for run in runs))) if runs else []
+        for measure, series in measures.items():
+            steps = sorted(set.intersection(*(set(run) for run in series))) if series else []
             if not steps:
                 continue
             mean, se = [], []
-            n = len(runs)
+            n = len(series)
             for step in steps:
-                values = [run[step] for run in runs]
+                values = [run[step] for run in series]
                 m = sum(values) / n
                 var = sum((v - m) ** 2 for v in values) / (n - 1) if n > 1 else 0.0
                 mean.append(m)

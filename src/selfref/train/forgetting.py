@@ -50,7 +50,7 @@ class IntrinsicReturn:
             return None
 
         def t(i: int) -> Tensor:
-            return torch.as_tensor(np.stack([s[i] for s in steps]), device=self.device)
+            return torch.as_tensor(np.stack([np.asarray(s[i]) for s in steps]), device=self.device)
 
         n = len(steps)
         extras = {"skill": t(3)} if steps[0][3] is not None else {}
