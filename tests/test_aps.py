@@ -280,3 +280,77 @@ def test_works_at_hidden_1024():
     aps = APS(OBS, ACT, hidden_dim=1024)
     reward, _ = aps.update_and_reward(batch(), 0)
     assert_intrinsic_reward(reward, B, detached=False)
+
+
+def urlb_critic_sf_count(obs: int, act: int, h: int, sf: int) -> int:
+    """URLB's CriticSF for states (agent/aps.py), counted by hand: trunk Linear(obs + sf + act,
+    h) + LayerNorm(h) (the task is part of its obs), two heads Linear(h, h), Linear(h, sf)."""
+    return ((obs + sf + act) * h + h) + 2 * h + 2 * ((h * h + h) + (h * sf + sf))
+
+
+@pytest.mark.parametrize("hidden", [256, 1024])
+@pytest.mark.parametrize("obs,act", [(24, 6), (78, 12)], ids=["walker", "quadruped"])
+def test_the_critic_is_urlbs_critic_sf(obs: int, act: int, hidden: int):
+    aps = APS(obs, act, hidden_dim=hidden)
+    agent = DDPG(obs, act, torch.device("cpu"), method=aps, hidden_dim=hidden)
+    want = urlb_critic_sf_count(obs, act, hidden, 10)
+    assert sum(p.numel() for p in agent.critic.parameters()) == want
+    assert sum(p.numel() for p in agent.critic_target.parameters()) == want
+    # Q = w·ψ per head, ψ = Linear(h, sf)(ReLU(Linear(h, h)(trunk([s, w, a])))), by hand.
+    g = torch.Generator().manual_seed(0)
+    s, a = torch.randn(7, obs, generator=g), torch.rand(7, act, generator=g) * 2 - 1
+    w = unit_rows(7, g)
+    heads = agent.critic.heads
+    with torch.no_grad():
+        for p in heads.parameters():  # nonzero biases, so that they matter
+            p.add_(torch.randn(p.shape, generator=g) * 0.1)
+        f = agent.critic.trunk(torch.cat([s, w, a], dim=1))
+        z = torch.relu(f @ heads.first.weight.T + heads.first.bias)
+        for i in range(2):
+            zi = z[:, i * hidden : (i + 1) * hidden]
+            psi = zi @ heads.out_weight[i].T + heads.out_bias[i]
+            torch.testing.assert_close(
+                agent.critic(s, a, w)[i], (psi * w).sum(1, keepdim=True), atol=1e-5, rtol=1e-5
+            )
+    scalar = DDPG(obs, act, torch.device("cpu"), method=APS(obs, act, hidden, critic="task_input"),
+                  hidden_dim=hidden)  # fmt: skip
+    assert sum(p.numel() for p in scalar.critic.parameters()) == want - 2 * 9 * (hidden + 1)
+
+
+def test_urlb_task_fit_refits_every_5_steps_past_num_init_steps_with_urlbs_lstsq():
+    """`task_fit=urlb`: URLB's finetune.py calls `regress_meta` when global_step >
+    num_init_steps and global_step % update_task_every_step == 0; its task is
+    `torch.linalg.lstsq(reward, φ̂(obs))` on n-step replay rows, normalised."""
+    aps = make(task_fit="urlb", num_init_steps=23, lstsq_batch_size=64)
+    replay = ReplayBuffer(OBS, ACT, capacity=1000, extra_specs={"skill": ((SF,), np.float32)})
+    rng = np.random.default_rng(0)
+    sampled: list[Batch] = []
+    original = replay.sample
+
+    def spy(n, rng_=None):
+        sampled.append(original(n, rng_))
+        return sampled[-1]
+
+    replay.sample = spy  # type: ignore[method-assign]
+    aps.start_finetune(4)
+    fits, obs = [], rng.normal(size=OBS).astype(np.float32)
+    for step in range(1, 41):
+        replay.add(obs, np.zeros(ACT, np.float32), float(rng.normal()), 1.0, **aps.init_meta())
+        before = len(sampled)
+        aps.finetune_step(replay, step)
+        if len(sampled) > before:
+            fits.append(step)
+            b = sampled[-1]
+            with torch.no_grad():
+                rep = aps.features(b.obs)
+            x = torch.linalg.lstsq(b.reward, rep).solution[: rep.size(1), :][0]  # URLB's call
+            torch.testing.assert_close(aps.task, x / torch.norm(x), atol=1e-5, rtol=0)
+            assert bool(aps.fitted)
+            np.testing.assert_array_equal(aps.init_meta()["skill"], aps.task.numpy())
+        obs = rng.normal(size=OBS).astype(np.float32)
+        if step % 10 == 0:
+            replay.end_episode(obs)
+            obs = rng.normal(size=OBS).astype(np.float32)
+    assert fits == [25, 30, 35, 40]
+    with pytest.raises(ConfigError, match=r"unknown agent.task_fit 'often'; valid choices: once"):
+        make(task_fit="often")

@@ -341,6 +341,10 @@ def positive(default: float) -> Any:
 
 REPRESENTATIONS = ("icm", "state")
 TASK_SOLVERS = ("normal", "lstsq")
+#: APS finetuning's task vector: fitted once (least squares) | URLB's refits.
+TASK_FITS = ("once", "urlb")
+#: APS's critic: successor features ψ with Q = w·ψ (URLB's CriticSF) | a scalar Q with w as input.
+APS_CRITICS = ("sf", "task_input")
 KNN_STATS = ("var", "std", "mean")
 CPC_LOSSES = ("infonce", "cic")
 KNN_SOURCES = ("obs", "next_obs")
@@ -495,11 +499,19 @@ class APSConfig(MethodConfig):
     knn_clip: float = real(1.0e-4)  # < 0: no clip, as URLB's PBE (equal to 0: distances >= 0)
     #: The reward on φ re-encoded after this step's update, as URLB (false: the loss's pass).
     reward_after_update: bool = True
-    #: Finetuning: the transitions after the seed frames that w is fitted on.
+    #: Finetuning: `task_fit=once` fits w on the first `num_init_steps` transitions after the
+    #: seed frames; `urlb` refits it every `update_task_every_step` steps once the finetuning
+    #: step counter passes `num_init_steps` (seed frames included), as URLB's finetune.py.
     num_init_steps: int = at_least(1, 4096)
-    #: Finetuning w: normal equations in float64 (repeatable) | lstsq (URLB: float32 lstsq,
-    #: which MKL rounds differently per process).
+    task_fit: str = one_of("once", *TASK_FITS)
+    #: `task_fit=urlb`: replay rows per refit (URLB's lstsq_batch_size).
+    lstsq_batch_size: int = at_least(1, 4096)
+    #: `task_fit=once`'s solver: normal equations in float64 (repeatable) | lstsq (float32
+    #: lstsq, which MKL rounds differently per process).
     task_solver: str = one_of("normal", *TASK_SOLVERS)
+    #: The critic: `sf`, URLB's CriticSF (each Q head outputs sf_dim successor features ψ,
+    #: Q = w·ψ) | `task_input` (a scalar Q head; w only an input, as every other method's skill).
+    critic: str = one_of("sf", *APS_CRITICS)
 
 
 @dataclass

@@ -6,11 +6,13 @@ reward adds APT's particle entropy of φ(s′) (exploration) to w·φ(s′)/‖�
 as URLB (`agent/aps.py`, `compute_intr_reward`; `utils.py`, `PBE`): φ after this step's update,
 raw (unnormalised) features, the k = 12 nearest within the batch (the row itself at 0), divided by
 the running mean of the kNN distances (updated with this batch first), minus 1e-4, floored at 0,
-averaged, log(1 + ·). Finetuning regresses the task reward on φ(s′) over the first
-`num_init_steps` transitions after the seed frames and keeps that w fixed. Deviations
-(docs/methods/aps.md): the critic takes w as an input (URLB: successor features ψ with Q = w·ψ);
-the fit is done once, with the one-step reward on φ(next state) (URLB refitted every 5 steps,
-n-step reward on φ(state), `lstsq` args swapped).
+averaged, log(1 + ·). The critic is URLB's CriticSF: each Q head outputs successor features ψ
+and Q = w·ψ (`agent.critic=task_input`: a scalar Q with w an input only). Finetuning regresses
+the task reward on φ(s′) over the first `num_init_steps` transitions after the seed frames and
+keeps that w fixed; `agent.task_fit=urlb` does what URLB's finetune.py does instead: every
+`update_task_every_step` steps once the step counter passes `num_init_steps`, w from a replay
+sample of `lstsq_batch_size` rows, n-step rewards on φ(s), by `lstsq(reward, φ)` — its arguments
+swapped, so w ∝ Φᵀr rather than the least-squares solution (docs/methods/aps.md).
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ class APS(URLMethod):
         self.knn_k, self.knn_avg, self.knn_clip = cfg.knn_k, cfg.knn_avg, cfg.knn_clip
         self.reward_after_update = cfg.reward_after_update
         self.num_init_steps, self.num_seed_steps = cfg.num_init_steps, 0
+        self.critic_features = cfg.sf_dim if cfg.critic == "sf" else 0
         self.phi = mlp(obs_dim, hidden_dim, cfg.sf_dim).apply(weight_init)
         self.rms: RunningMeanStd | None = RunningMeanStd((1,)) if cfg.knn_rms else None
         self.opt = make_adam(self.phi.parameters(), cfg.lr)
@@ -145,6 +148,9 @@ class APS(URLMethod):
         """Called after each stored transition. The transition acted at step `num_seed_steps`
         (the first after the seed frames) is the newest row when `global_step` is one more; the
         fit runs as soon as `num_init_steps` transitions from there on are complete."""
+        if self.cfg.task_fit == "urlb":
+            self._urlb_refit(replay, global_step)
+            return
         if bool(self.fitted) or global_step <= self.num_seed_steps:
             return
         if int(self.start_row) < 0:
@@ -162,6 +168,25 @@ class APS(URLMethod):
         self.fit_task(
             torch.tensor(next_obs, device=device), torch.tensor(reward, device=device)[:, None]
         )
+
+    @torch.no_grad()
+    def _urlb_refit(self, replay: ReplayBuffer, global_step: int) -> None:
+        """URLB's `regress_meta`, at the steps its finetune.py calls it: `global_step` is the
+        step counter the next action is taken at (seed frames included), so the refit precedes
+        that action as in URLB. Its `torch.linalg.lstsq(reward, rep)` solves min ‖r·x − Φ‖ for
+        a 1 × sf_dim row x = rᵀΦ / rᵀr: normalised, w = Φᵀr / ‖Φᵀr‖, computed here in that
+        closed form (in float64: the same direction, the same in every process)."""
+        every = self.update_task_every_step
+        if global_step <= self.num_init_steps or global_step % every:
+            return
+        batch = replay.sample(self.cfg.lstsq_batch_size)
+        phi = self.features(batch.obs).double()
+        w = (phi * batch.reward.double()).sum(dim=0)
+        norm = w.norm()
+        if not torch.isfinite(norm) or norm < 1e-12:  # URLB: 0/0; no task reward seen yet
+            return
+        self.task.copy_((w / norm).float())
+        self.fitted.fill_(True)
 
     @torch.no_grad()
     def fit_task(self, next_obs: Tensor, reward: Tensor) -> None:

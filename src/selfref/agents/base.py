@@ -41,6 +41,9 @@ class URLMethod(nn.Module):
 
     #: Finetuning copies the whole pretrained critic, not only its trunk (URLB's ProtoRL).
     init_whole_critic: ClassVar[bool] = False
+    #: > 0: each Q head outputs this many successor features ψ and Q = skill·ψ (APS, URLB's
+    #: CriticSF; the skill is then the task vector w); 0: a scalar Q.
+    critic_features: int = 0
     #: kNN methods measure a reward against a set of states: outside a replay batch they take a
     #: replay batch as that set (`compute_reward`'s `reference`).
     needs_reference: ClassVar[bool] = False

@@ -112,9 +112,11 @@ class TwinHeads(nn.Module):
     are one multiply-and-sum. Same function, parameters and initialisation as two separate
     heads, in a fraction of the kernels (what a batch-512 update on a CPU is made of)."""
 
-    def __init__(self, in_dim: int, hidden_dim: int, num: int = 2, ref_dim: int = 0) -> None:
+    def __init__(
+        self, in_dim: int, hidden_dim: int, num: int = 2, ref_dim: int = 0, out_dim: int = 1
+    ) -> None:
         super().__init__()
-        self.num, self.hidden_dim = num, hidden_dim
+        self.num, self.hidden_dim, self.out_dim = num, hidden_dim, out_dim
         # Each head's first layer as nn.Linear(in_dim + ref_dim, hidden) with weight_init (an
         # orthogonal matrix, zero bias); the heads' rows stacked.
         first = torch.empty(num * hidden_dim, in_dim + ref_dim)
@@ -128,26 +130,33 @@ class TwinHeads(nn.Module):
         self.ref_weight: nn.Parameter | None = None
         if ref_dim:
             self.ref_weight = nn.Parameter(first[:, in_dim:].T.clone())
-        out = torch.empty(num, hidden_dim)
-        for i in range(num):  # nn.Linear(hidden, 1) with weight_init: a random unit row
-            nn.init.orthogonal_(out[i : i + 1])
-        self.out_weight = nn.Parameter(out)
-        self.out_bias = nn.Parameter(torch.zeros(num))
+        # Each head's nn.Linear(hidden, out_dim) with weight_init (orthogonal, zero bias): for
+        # one output a random unit row, kept as (num, hidden).
+        out = torch.empty(num, out_dim, hidden_dim)
+        for i in range(num):
+            nn.init.orthogonal_(out[i])
+        self.out_weight = nn.Parameter(out[:, 0].clone() if out_dim == 1 else out)
+        self.out_bias = nn.Parameter(
+            torch.zeros(num) if out_dim == 1 else torch.zeros(num, out_dim)
+        )
 
     def forward(self, h: Tensor, ref_term: Tensor | None = None) -> Tensor:
-        """h: (B, in_dim) → (num, B, 1). `ref_term` (B, num·hidden) is u's contribution to
-        the first layer (`Critic.reference`), the heads side by side."""
+        """h: (B, in_dim) → (num, B, out_dim). `ref_term` (B, num·hidden) is u's contribution
+        to the first layer (`Critic.reference`), the heads side by side."""
         z = self.first(h)
         if ref_term is not None:
             z = z + ref_term
         z = F.relu(z).view(h.shape[0], self.num, self.hidden_dim)
+        if self.out_dim > 1:
+            return torch.einsum("bnh,noh->nbo", z, self.out_weight) + self.out_bias[:, None]
         q = (z * self.out_weight).sum(dim=-1) + self.out_bias  # (B, num)
         return q.T.unsqueeze(-1)
 
 
 class Critic(nn.Module):
     """URLB's states critic: trunk Linear-LayerNorm-Tanh on [obs, skill, action] → twin Q heads,
-    each Linear-ReLU on [feature, u] → Linear(1).
+    each Linear-ReLU on [feature, u] → Linear(1). With `sf_dim` (APS: URLB's CriticSF) each head
+    ends in Linear(sf_dim), successor features ψ, and Q = skill·ψ.
 
     The critic's aggregator attends from [obs, skill], so its u does not depend on the action."""
 
@@ -159,15 +168,19 @@ class Critic(nn.Module):
         skill_dim: int = 0,
         ref_dim: int = 0,
         aggregator: ExtraModule | None = None,
+        sf_dim: int = 0,
     ) -> None:
         super().__init__()
+        if sf_dim and sf_dim != skill_dim:
+            raise ValueError(f"successor features need sf_dim ({sf_dim}) = skill_dim ({skill_dim})")
         self.trunk = nn.Sequential(
             nn.Linear(obs_dim + skill_dim + action_dim, hidden_dim),
             nn.LayerNorm(hidden_dim),
             nn.Tanh(),
         )
         self.trunk.apply(weight_init)
-        self.heads = TwinHeads(hidden_dim, hidden_dim, ref_dim=ref_dim)
+        self.sf_dim = sf_dim
+        self.heads = TwinHeads(hidden_dim, hidden_dim, ref_dim=ref_dim, out_dim=max(sf_dim, 1))
         self.hidden_dim = hidden_dim
         self.aggregator = aggregator
 
@@ -193,7 +206,11 @@ class Critic(nn.Module):
         feature = self.trunk(_cat(obs, skill, action))
         if ref_term is None:
             ref_term = self.reference(obs, skill, refs)
-        return self.heads(feature, ref_term)
+        q = self.heads(feature, ref_term)
+        if self.sf_dim:  # Q = w·ψ per head
+            assert skill is not None
+            return (q * skill).sum(dim=-1, keepdim=True)
+        return q
 
 
 class DDPG:
@@ -236,7 +253,13 @@ class DDPG:
             obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._extra_module()
         ).to(device)
         self.critic = Critic(
-            obs_dim, action_dim, hidden_dim, self.skill_dim, ref_dim, self._extra_module()
+            obs_dim,
+            action_dim,
+            hidden_dim,
+            self.skill_dim,
+            ref_dim,
+            self._extra_module(),
+            sf_dim=method.critic_features if method is not None else 0,
         ).to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_opt = make_adam(self.actor.parameters(), lr)
