@@ -18,7 +18,8 @@ VIDEO_DIR = "eval_video"
 
 
 def camera_for(domain: str) -> int:
-    """URLB's choice: the quadruped's default camera 0 is a fixed one it soon walks out of."""
+    """URLB pretrain.py's choice (its finetune.py records camera 0 everywhere): the quadruped's
+    camera 0 is a fixed one it soon walks out of."""
     return 2 if domain == "quadruped" else 0
 
 
