@@ -136,3 +136,19 @@ def test_search_without_seed_steps_ties_and_resume():
 
 def test_full_state_round_trip_includes_optimizers():
     assert_round_trip(method(), method, batch, 5, torch_seed=5)
+
+
+def test_the_encoders_mu_and_log_var_layers_are_initialised_as_urlbs_two_layers():
+    """URLB's VAE has enc_mu and enc_logvar, Linear(150, code_dim) each with weight_init
+    (orthogonal rows, zero bias); the fused layer's two blocks must be orthogonal each, and
+    independent of each other (one orthogonal (2·code, 150) matrix would make them
+    orthogonal to each other too)."""
+    smm = SMM(24, 6)
+    w, b = smm.vae["enc"][-1].weight, smm.vae["enc"][-1].bias
+    c = smm.code_dim
+    assert w.shape == (2 * c, 150)
+    eye = torch.eye(c)
+    torch.testing.assert_close(w[:c] @ w[:c].T, eye, atol=1e-5, rtol=0)
+    torch.testing.assert_close(w[c:] @ w[c:].T, eye, atol=1e-5, rtol=0)
+    assert (w[:c] @ w[c:].T).abs().max() > 0.05  # not one orthogonal matrix
+    assert torch.count_nonzero(b) == 0

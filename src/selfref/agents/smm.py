@@ -63,6 +63,12 @@ class SMM(URLMethod):
         )
         self.discriminator = mlp(obs_dim, hidden_dim, cfg.skill_dim)
         self.apply(weight_init)
+        # URLB's encoder ends in two layers, enc_mu and enc_logvar, each initialised orthogonal
+        # on its own: the fused layer's two row blocks likewise (not one orthogonal matrix).
+        with torch.no_grad():
+            head = self.vae["enc"][-1].weight
+            nn.init.orthogonal_(head[: cfg.code_dim])
+            nn.init.orthogonal_(head[cfg.code_dim :])
         self.vae_opt = make_adam(self.vae.parameters(), cfg.vae_lr)
         self.disc_opt = make_adam(self.discriminator.parameters(), cfg.sp_lr)
         self.num_seed_steps = 0
