@@ -914,6 +914,25 @@ def test_finetuning_freezes_the_critic_aggregator_not_the_actors(freeze):
         assert changed(agent.critic.aggregator, critic_agg) == set(critic_agg)
 
 
+def test_a_fresh_critic_keeps_its_aggregator_learning():
+    """`init.critic=false`: nothing of the critic is copied, so there is no pretrained
+    aggregator to freeze; the fresh one learns with the rest of the critic."""
+    rng = np.random.default_rng(8)
+    cfg = sr_cfg("nn")
+    pretrained = sr_agent("rnd", cfg, seed=1)
+    fill_replay(pretrained, 4, rng)
+    agent = sr_agent("rnd", cfg, seed=2)
+    fresh = clone_params(agent.critic.aggregator)
+    agent.init_from_pretrained(pretrained.snapshot_state_dict(), critic=False)
+    agent.extra.start_finetune(10)
+    assert changed(agent.critic.aggregator, fresh) == set()  # not copied
+    assert not agent.critic_aggregator_frozen
+    replay, _ = fill_replay(agent, 3, rng)
+    for step in range(3):
+        agent.update(replay.sample(32), 100 + step, reward_free=False)
+    assert changed(agent.critic.aggregator, fresh) == set(fresh)
+
+
 # ------------------------------------------------------------------ 8. snapshot and checkpoint
 def test_snapshot_round_trip_restores_memory_query_and_aggregators(tmp_path):
     rng = np.random.default_rng(9)

@@ -518,7 +518,9 @@ class DDPG:
             if self.extra.state_key not in state:
                 raise RuntimeError(f"the snapshot was pretrained without {self.extra.display_name}")
             self.extra.load_snapshot(state[self.extra.state_key])
-        if self.extra is not None and self.extra.freeze_pretrained_critic:
+        # Only a copied aggregator is a pretrained one to keep (with `critic=False` the critic,
+        # its aggregator included, starts fresh and learns).
+        if critic and self.extra is not None and self.extra.freeze_pretrained_critic:
             self._freeze_critic_aggregator()
 
     def _freeze_critic_aggregator(self) -> None:
