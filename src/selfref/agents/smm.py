@@ -66,7 +66,9 @@ class SMM(URLMethod):
         # URLB's encoder ends in two layers, enc_mu and enc_logvar, each initialised orthogonal
         # on its own: the fused layer's two row blocks likewise (not one orthogonal matrix).
         with torch.no_grad():
-            head = self.vae["enc"][-1].weight
+            enc = self.vae["enc"]
+            assert isinstance(enc, nn.Sequential)
+            head = enc[-1].weight
             nn.init.orthogonal_(head[: cfg.code_dim])
             nn.init.orthogonal_(head[cfg.code_dim :])
         self.vae_opt = make_adam(self.vae.parameters(), cfg.vae_lr)
