@@ -67,8 +67,8 @@ class SMM(URLMethod):
         # on its own: the fused layer's two row blocks likewise (not one orthogonal matrix).
         with torch.no_grad():
             enc = self.vae["enc"]
-            assert isinstance(enc, nn.Sequential)
-            head = enc[-1].weight
+            assert isinstance(enc, nn.Sequential) and isinstance(enc[-1], nn.Linear)
+            head: Tensor = enc[-1].weight
             nn.init.orthogonal_(head[: cfg.code_dim])
             nn.init.orthogonal_(head[cfg.code_dim :])
         self.vae_opt = make_adam(self.vae.parameters(), cfg.vae_lr)
