@@ -8,8 +8,12 @@ runs compute must too.
 
 The runs: pretraining of knowledge- (RND), data- (APT, ProtoRL) and competence-based (DIAYN,
 APS) methods, each plain and with Self-Reference, on point_mass_maze, then a finetune from each
-snapshot, and DDPG / DDPG + SR from scratch. Every train.csv and eval.csv cell is recorded as
-written (floats as repr writes them) except the wall-clock ones (fps, time, ms).
+snapshot, and DDPG / DDPG + SR from scratch. Then RND and RND + SR at the efficiency grid's
+sizes (quadruped, hidden 256, batch 512; 3000 frames, 1000 of them seed frames) and a finetune
+from the SR snapshot with the forgetting probes: a product's summation order can depend on its
+shape, so a change can keep the tiny runs identical and still move the grid's floats (two did,
+2026-12-25: docs/results.md). Every train.csv and eval.csv cell is recorded as written (floats
+as repr writes them) except the wall-clock ones (fps, time, ms).
 """
 
 from __future__ import annotations
@@ -79,6 +83,18 @@ def runs() -> list[tuple[str, list[str]]]:
         out.append((f"finetune/ddpg{'_sr' if sr else ''}", ["finetune", "agent=ddpg",
                     f"task={TASK}", "num_train_frames=2000", "eval_every_frames=1000",
                     "num_eval_episodes=2", *COMMON, *(SR if sr else [])]))  # fmt: skip
+    # The efficiency grid's networks, batch and states (its settings but the length and seed
+    # frames); the SR rollout is halved so that the query module steps within the run.
+    grid = ["num_seed_frames=1000", "num_train_frames=3010", "tensorboard=false", "device=cpu",
+            "torch_threads=1"]  # fmt: skip
+    grid_sr = ["sr=on", "sr.ppo.num_steps=1024"]
+    for sr in (False, True):
+        name = f"pretrain/rnd{'_sr' if sr else ''}_quadruped"
+        out.append((name, ["pretrain", "agent=rnd", "domain=quadruped", "snapshots=[3000]",
+                           *grid, *(grid_sr if sr else [])]))  # fmt: skip
+    out.append(("finetune/rnd_sr_quadruped", ["finetune", "agent=rnd", "task=quadruped_walk",
+                "snapshot_ts=3000", "forgetting=true", "eval_every_frames=3000",
+                "num_eval_episodes=1", *grid, *grid_sr]))  # fmt: skip
     return out
 
 
@@ -99,7 +115,8 @@ def record(out: Path, root: Path) -> None:
         argv = [sys.executable, "-m", "selfref", *args, f"root_dir={root}"]
         argv.append(f"run_dir={root}/{name}")
         if args[0] == "finetune" and "agent=ddpg" not in args:
-            snapshot = root / name.replace("finetune/", "pretrain/") / "snapshots/snapshot_2000.pt"
+            ts = next(a.split("=", 1)[1] for a in args if a.startswith("snapshot_ts="))
+            snapshot = root / name.replace("finetune/", "pretrain/") / f"snapshots/snapshot_{ts}.pt"
             argv.append(f"snapshot={snapshot}")
         print(f"[equivalence] {name}", flush=True)
         proc = subprocess.run(argv, capture_output=True, text=True, env=env)

@@ -416,15 +416,17 @@ class DDPG:
         self, obs: Tensor, skill: Tensor | None, step: int, refs: Tensor | None = None
     ) -> dict[str, float]:
         # The critic's u does not depend on the action, so no gradient reaches the actor through
-        # it: its contribution is a constant here, the stepped critic's, computed in one
-        # attention with the actor's own. `sr.reuse_critic_reference` takes the one the critic
-        # update computed (before the critic's optimiser step) instead of recomputing it.
+        # it: its contribution is a constant here, the stepped critic's. `sr.reuse_critic_reference`
+        # takes the one the critic update computed (before the critic's optimiser step) instead
+        # of recomputing it. The compiled update computes it in one attention with the actor's
+        # own (`reference_terms`); eagerly each is its own attention, whose gradient sums round
+        # as the efficiency grid's frozen code did (docs/results.md), so committed runs rerun
+        # from `main` cell for cell.
         ref_term, self._critic_ref_term = self._critic_ref_term, None
-        actor_term = None
         if ref_term is None:
-            actor_term, ref_term = self.reference_terms(obs, skill, refs, self.critic)
-            ref_term = None if ref_term is None else ref_term.detach()
-        mu = self.actor(obs, skill, refs, ref_term=actor_term)
+            with torch.no_grad():
+                ref_term = self.critic.reference(obs, skill, refs)
+        mu = self.actor(obs, skill, refs)
         action = noisy_action(mu, self.stddev(step), self.stddev_clip)
         q = self.critic(obs, action, skill, ref_term=ref_term).min(dim=0).values
         loss = -q.mean()

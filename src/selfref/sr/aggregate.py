@@ -177,15 +177,24 @@ def mix(
     """The attention itself, for G heads (of one aggregator or several side by side): per head
     [Σ_j α_j s_j, β] with β the attention mass of each step index, (B, G, obs + D).
 
-    Token j's time bias q·T_{t(j)} and each step's β go through `step_matrix` (a product with
-    a one-hot (D, k·D) matrix), not through a view with D innermost: the softmax is then one
-    contiguous row per head, which the compiler vectorises (with the time bias read at j mod D
-    its softmax kernels took ≈ 4 ns an element on a CPU, by inductor's kernel profiler)."""
+    Token j's step index is j mod D (each key's D states in time order). Eagerly its time bias
+    q·T_{t(j)} is read through a view with D innermost and β sums that view. Under
+    `torch.compile` both go through `step_matrix` (a product with a one-hot (D, k·D) matrix)
+    instead: the softmax is then one contiguous row per head, which the compiler vectorises
+    (read at j mod D its kernels took ≈ 4 ns an element on a CPU, by inductor's kernel
+    profiler). The two are the same function, but the product sums β in another order, so
+    eager keeps the view: its floats are those the efficiency grid's frozen code computed
+    (`docs/results.md`), and a committed run reruns from `main` cell for cell."""
     b, n, obs = refs.shape
     qk = addmm(query_bias, x, query, onednn).view(b, -1, obs + traj_len)  # (B, G, obs + D)
     g = qk.shape[1]
-    steps = step_matrix(traj_len, n, refs)  # (D, n)
     scores = torch.bmm(qk[..., :obs], refs.transpose(1, 2))  # (B, G, n)
+    if not torch.compiler.is_compiling():
+        scores = scores.view(b, g, -1, traj_len) + qk[..., None, obs:]
+        alpha = torch.softmax(scores.view(b, g, n), dim=-1)
+        mixed = torch.bmm(alpha, refs)  # (B, G, obs)
+        return torch.cat([mixed, alpha.view(b, g, -1, traj_len).sum(2)], dim=-1)
+    steps = step_matrix(traj_len, n, refs)  # (D, n)
     time_bias = (qk[..., obs:].reshape(b * g, traj_len) @ steps).view(b, g, n)
     alpha = torch.softmax(scores + time_bias, dim=-1)
     mixed = torch.bmm(alpha, refs)  # (B, G, obs)
