@@ -14,6 +14,14 @@ line, not hours of rerun). Each run then goes through `selfref <phase>` in a pro
 own, and its config.yaml, train.csv, eval.csv and score are compared with the committed ones
 cell for cell, the wall-clock columns aside. Exit status 1 when a run differs (the first
 difference is named), 0 when all match.
+
+`--frames N` reruns only each named run's first N frames (`stop_at_frame=N`: the run itself,
+its schedules planned for its full length, stopped there) and compares the train.csv and
+eval.csv rows up to frame N: minutes instead of hours. A snapshot a finetune needs is still
+made by its pretraining in full.
+
+    python scripts/rerun.py efficiency_quadruped results/efficiency_quadruped/runs \
+        pretrain/quadruped/rnd_sr/seed0 --root /tmp/rerun --frames 12010 torch_threads=1
 """
 
 from __future__ import annotations
@@ -36,8 +44,8 @@ def rows(path: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in r.items() if not CLOCK.match(k)} for r in csv.DictReader(f)]
 
 
-#: Settings that name where a run lives, not what it computes.
-PLACES = ("root_dir", "run_dir", "pretrain_dir")
+#: Settings that name where a run lives or when it stops (`--frames`), not what it computes.
+PLACES = ("root_dir", "run_dir", "pretrain_dir", "stop_at_frame")
 
 
 def flatten(node: object, prefix: str = "") -> dict[str, object]:
@@ -57,9 +65,10 @@ def settings(path: Path) -> dict[str, object]:
     return {k: v for k, v in flatten(yaml.safe_load(path.read_text())).items() if k not in PLACES}
 
 
-def difference(committed: Path, rerun: Path) -> str | None:
+def difference(committed: Path, rerun: Path, frames: int | None = None) -> str | None:
     """The first way `rerun`'s outputs differ from `committed`'s (None when they match): each
-    CSV cell as written (floats as repr writes them, so equal means bit-equal), and the score."""
+    CSV cell as written (floats as repr writes them, so equal means bit-equal), and the score.
+    With `frames`, only the CSV rows up to that frame (a rerun's first frames, `--frames`)."""
     if (committed / "config.yaml").exists() and (rerun / "config.yaml").exists():
         a, b = settings(committed / "config.yaml"), settings(rerun / "config.yaml")
         # A key only the rerun has is a setting added since, at its default (the old behaviour).
@@ -73,6 +82,8 @@ def difference(committed: Path, rerun: Path) -> str | None:
         if not (rerun / name).exists():
             return f"the rerun wrote no {name}"
         a, b = rows(committed / name), rows(rerun / name)
+        if frames is not None:
+            a, b = ([r for r in x if float(r["frame"]) <= frames] for x in (a, b))
         if len(a) != len(b):
             return f"{name}: {len(b)} rows, committed {len(a)}"
         for i, (ra, rb) in enumerate(zip(a, b, strict=True), 1):
@@ -81,7 +92,7 @@ def difference(committed: Path, rerun: Path) -> str | None:
             for key, value in ra.items():
                 if rb[key] != value:
                     return f"{name} row {i} ({key}): {rb[key]}, committed {value}"
-    if (committed / "result.json").exists():
+    if frames is None and (committed / "result.json").exists():
         if not (rerun / "result.json").exists():
             return "the rerun wrote no result.json"
         a, b = (json.loads((d / "result.json").read_text())["score"] for d in (committed, rerun))
@@ -113,6 +124,9 @@ def main(argv: list[str]) -> None:
                    help="runs below COMMITTED (pretrain/quadruped/rnd/seed0) and the overrides "
                         "the grid ran with (torch_threads=1)")  # fmt: skip
     p.add_argument("--root", type=Path, required=True, help="root_dir for the reruns")
+    p.add_argument("--frames", type=int, metavar="N",
+                   help="rerun only the named runs' first N frames and compare their rows up "
+                        "to frame N")  # fmt: skip
     args, rest = p.parse_known_args(argv)  # items after --root come back here
     if any(r.startswith("-") for r in rest):
         p.error(f"unrecognized arguments: {' '.join(r for r in rest if r.startswith('-'))}")
@@ -123,6 +137,10 @@ def main(argv: list[str]) -> None:
         sys.exit(f"rerun: error: {placed[0]!r}: the reruns' root_dir is --root")
     if not runs:
         sys.exit("rerun: error: name at least one committed run, e.g. pretrain/quadruped/rnd/seed0")
+    if args.frames is not None and args.frames < 1:
+        sys.exit(f"rerun: error: --frames {args.frames}: a number of frames >= 1")
+    if any(o.split("=", 1)[0].lstrip("+~") == "stop_at_frame" for o in overrides):
+        sys.exit("rerun: error: stop_at_frame is set by --frames")
     missing = [r for r in runs if not (args.committed / r).is_dir()]
     if missing:
         sys.exit(f"rerun: error: no committed run {args.committed / missing[0]}")
@@ -154,7 +172,18 @@ def main(argv: list[str]) -> None:
                     "writes: name the whole grid, or put the snapshot there"
                 )
             todo.append(("for its snapshot", producer))
+        if args.frames is not None:  # the named run itself, stopped at that frame
+            prefix = run.with_override(f"stop_at_frame={args.frames}")
+            if id(run) in committed_rel:
+                committed_rel[id(prefix)] = committed_rel[id(run)]
+            run = prefix
         todo.append(("", run))
+    if args.frames is not None:
+        cut = {r.key for why, r in todo if not why}
+        full = [r for why, r in todo if why and r.key in cut]
+        if full:
+            sys.exit(f"rerun: error: --frames: {full[0].run_dir} makes a snapshot another named "
+                     "run needs, so it must run in full: rerun them separately")  # fmt: skip
     reasons: dict[sweep.Run, str] = {}
     for why, run in todo:  # a snapshot two finetunes share is made once
         reasons.setdefault(run, why)
@@ -187,8 +216,10 @@ def main(argv: list[str]) -> None:
         rel = committed_rel.get(id(run))
         if rel is None:
             continue  # a pretraining run that was not asked for and is not committed
-        found = difference(args.committed / rel, run.run_dir)
-        print(f"rerun: {rel}: {'matches the committed run' if found is None else found}")
+        frames = args.frames if run.sets("stop_at_frame") else None
+        found = difference(args.committed / rel, run.run_dir, frames)
+        same = "matches the committed run" + (f" up to frame {frames:,}" if frames else "")
+        print(f"rerun: {rel}: {same if found is None else found}")
         failed += found is not None
     if failed:
         sys.exit(f"rerun: {failed} run(s) differ from their committed outputs")

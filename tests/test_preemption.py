@@ -24,7 +24,7 @@ from conftest import TINY, TINY_SR, compose_cfg
 from fake_env import FakeEnv
 
 from selfref.envs.wrapper import Env
-from selfref.errors import Preempted
+from selfref.errors import Preempted, StoppedAsAsked
 from selfref.train.workspace import Workspace
 from selfref.utils import verified_torch_load
 
@@ -109,6 +109,34 @@ def test_sigterm_mid_episode_resumes_to_the_uninterrupted_snapshot(tmp_path, mon
     pd.testing.assert_frame_equal(train_a[cols], train_b[cols])
 
 
+def test_stop_at_frame_is_the_full_runs_prefix_and_resumes_to_its_end(tmp_path, fake_env):
+    """`stop_at_frame`: the run's first frames exactly (its schedules planned for the whole
+    run), a checkpoint, exit status 0; the same command without it ends as the uninterrupted
+    run does."""
+    pre = [*PRE, "num_train_frames=600", "snapshots=[600]", "num_seed_frames=200"]
+    ref = _run("pretrain", tmp_path / "ref", pre)
+    cfg = compose_cfg("pretrain", [f"root_dir={tmp_path / 'cut'}", *pre, "stop_at_frame=450"])
+    ws = Workspace(cfg, cfg.run_dir)
+    with pytest.raises(StoppedAsAsked) as info:
+        ws.run()
+    assert info.value.exit_code == 0
+    assert "stopped at frame 450 (stop_at_frame=450)" in str(info.value)
+    ckpt = verified_torch_load(ws.run_dir / "checkpoint.pt", "", weights_only=False)
+    assert ckpt["counters"]["global_step"] == 450 and ckpt["episode"]["steps"] == 50
+    assert not (ws.run_dir / ws.done_file.name).exists()
+    train_a = pd.read_csv(ref.run_dir / "train.csv")
+    prefix = pd.read_csv(ws.run_dir / "train.csv")
+    cols = ["frame", "episode_reward", "train/intr_return", "train/critic_loss"]
+    pd.testing.assert_frame_equal(prefix[cols], train_a[cols].iloc[:4])
+    resumed = _run("pretrain", tmp_path / "cut", pre)  # without stop_at_frame
+    snap = "snapshots/snapshot_600.pt"
+    a = torch.load(ref.run_dir / snap, weights_only=True)
+    b = torch.load(resumed.run_dir / snap, weights_only=True)
+    _assert_same_tensors(a["state"], b["state"])
+    train_b = pd.read_csv(resumed.run_dir / "train.csv")
+    pd.testing.assert_frame_equal(train_a[cols], train_b[cols])
+
+
 @pytest.mark.slow
 def test_sigusr2_mid_episode_with_self_reference(tmp_path, monkeypatch):
     """Self-Reference's episode in progress (its states, the query rollout) travels too."""
@@ -120,6 +148,37 @@ def test_sigusr2_mid_episode_with_self_reference(tmp_path, monkeypatch):
     a = torch.load(ref.run_dir / snap, weights_only=True)
     b = torch.load(resumed.run_dir / snap, weights_only=True)
     _assert_same_tensors(a["state"], b["state"])
+
+
+def test_stop_at_an_evaluation_frame_evaluates_first_and_resumes_to_the_same_result(
+    tmp_path, fake_env
+):
+    """A finetune with the forgetting probes stopped at frame 200, where an evaluation is due:
+    the prefix has it (eval.csv's rows up to frame 200 are the uninterrupted run's), and the
+    resumed run does not redo it and reports what the uninterrupted run reports."""
+    tiny = [*TINY, "num_seed_frames=100"]
+    pre = ["agent=diayn", f"domain={MAZE}", "num_train_frames=300", "snapshots=[300]", *tiny]
+    fin = ["agent=diayn", f"task={TASK}", "num_train_frames=400", "snapshot_ts=300",
+           "eval_every_frames=200", "num_eval_episodes=2", "forgetting=true",
+           "forgetting_step=100", *tiny]  # fmt: skip
+    for root in ("ref", "cut"):
+        _run("pretrain", tmp_path / root, pre)
+    ref = _run("finetune", tmp_path / "ref", fin)
+    cfg = compose_cfg("finetune", [f"root_dir={tmp_path / 'cut'}", *fin, "stop_at_frame=200"])
+    ws = Workspace(cfg, cfg.run_dir)
+    with pytest.raises(StoppedAsAsked):
+        ws.run()
+    eval_a = pd.read_csv(ref.run_dir / "eval.csv")
+    prefix = pd.read_csv(ws.run_dir / "eval.csv")
+    assert prefix["frame"].tolist() == [0, 200]
+    pd.testing.assert_frame_equal(prefix[["frame", "episode_reward"]],
+                                  eval_a[["frame", "episode_reward"]].iloc[:2])  # fmt: skip
+    resumed = _run("finetune", tmp_path / "cut", fin)
+    a = json.loads((ref.run_dir / "result.json").read_text())
+    b = json.loads((resumed.run_dir / "result.json").read_text())
+    a.pop("snapshot"), b.pop("snapshot")
+    assert a == b  # score, evaluation returns, KL and intrinsic return
+    assert pd.read_csv(resumed.run_dir / "eval.csv")["frame"].tolist() == [0, 200, 400]
 
 
 def test_sigint_during_an_evaluation_redoes_it_and_ends_with_the_same_result(

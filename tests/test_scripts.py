@@ -158,6 +158,22 @@ def test_rerun_compares_a_rerun_cell_for_cell_apart_from_the_clock(tmp_path):
     assert difference(committed, newer) == "the rerun wrote no eval.csv"
 
 
+def test_a_prefix_rerun_is_compared_up_to_its_frame_only(tmp_path):
+    """`--frames`: the committed rows after the prefix's frame and the score are not compared;
+    a committed row within it that the prefix lacks, or a differing cell, is a difference."""
+    difference = load_script("rerun").difference
+    committed = _run_outputs(tmp_path / "committed")
+    with (committed / "train.csv").open("a") as f:
+        f.write("2000,40.0,3,0.125\n")
+    prefix = _run_outputs(tmp_path / "prefix", score=1.0)  # rows up to frame 1000, no score
+    (prefix / "result.json").unlink()
+    assert difference(committed, prefix, frames=1500) is None
+    assert difference(committed, prefix) == "train.csv: 1 rows, committed 2"
+    assert difference(committed, prefix, frames=2000) == "train.csv: 1 rows, committed 2"
+    changed = _run_outputs(tmp_path / "changed", loss="0.3")
+    assert difference(committed, changed, frames=1500).startswith("train.csv row 1 (train/")
+
+
 #: The efficiency grid at a toy scale (docs/results.md's rehearsal): RND runs of 2000 frames.
 TOY_GRID = [
     "pretrain.num_train_frames=2000",
@@ -203,6 +219,12 @@ def test_rerun_repeats_a_finetune_and_its_pretraining_and_finds_a_changed_cell(t
     out = capsys.readouterr().out
     assert "pretrain/quadruped/rnd/seed0: matches the committed run" in out
     assert f"{fine}: matches the committed run" in out
+    # The finetune's first 1000 frames only (its pretraining in full, for the snapshot).
+    prefix = ["efficiency_quadruped", str(committed), fine, "--root", str(tmp_path / "prefix")]
+    rerun([*prefix, "--frames", "1000", *TOY_GRID])
+    assert f"{fine}: matches the committed run up to frame 1,000" in capsys.readouterr().out
+    run_dir = tmp_path / "prefix" / "efficiency_quadruped" / fine
+    assert (run_dir / "checkpoint.pt").exists() and not (run_dir / "result.json").exists()
     train = committed / fine / "train.csv"
     lines = train.read_text().splitlines()
     header = lines[0].split(",")

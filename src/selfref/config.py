@@ -297,6 +297,7 @@ RESUMABLE_KEYS = frozenset(
         "wandb_project",
         "save_video",
         "checkpoint_every_frames",
+        "stop_at_frame",
         "keep_checkpoint",
     }
 )

@@ -56,6 +56,13 @@ class Preempted(RunStopped):
         self.exit_code = 128 + signum
 
 
+class StoppedAsAsked(RunStopped):
+    """`stop_at_frame` reached: the run checkpointed and stopped, as its command asked (exit
+    status 0); the same command without it goes on."""
+
+    exit_code = 0
+
+
 class WriteFailed(RunStopped):
     """A full disk, a quota, a read-only or forbidden directory met while the run writes."""
 

@@ -148,6 +148,11 @@ class CommonConfig:
     #: A resumable checkpoint (at an episode boundary) every so many frames; 0 = never.
     checkpoint_every_frames: int = at_least(0, 100_000)
     keep_checkpoint: bool = False  # false: delete it once the run has finished
+    #: Stop at this frame (after its evaluation, if one is due) as a stop signal would:
+    #: checkpoint, then exit with status 0, every schedule still planned for num_train_frames.
+    #: So the run's first frames, exactly: a rerun checked against a committed run in minutes
+    #: (`scripts/rerun.py --frames`). The same command without it goes on. 0 = never.
+    stop_at_frame: int = at_least(0, 0)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     #: The config groups (`agent=<method>`, `sr=on|off`), checked by their owners.

@@ -32,6 +32,7 @@ from selfref.envs.wrapper import TimeStep
 from selfref.errors import (
     ConfigError,
     Preempted,
+    StoppedAsAsked,
     first_line,
 )
 from selfref.replay import Batch, ReplayBuffer
@@ -512,6 +513,8 @@ class Workspace:
         while self.global_frame < cfg.num_train_frames:
             if ep.steps == 0:
                 self._evaluate_if_due(ep)
+            if cfg.stop_at_frame and self.global_frame >= cfg.stop_at_frame:
+                self._stop_now(ep, asked=True)  # after the evaluation due at this frame
             t0 = clock()
             self._at("before_act", ep, c.global_step)
             obs = ep.time_step.observation
@@ -609,9 +612,10 @@ class Workspace:
             self.save_checkpoint()
 
     # ------------------------------------------------------------------- stopping on a signal
-    def _stop_now(self, ep: Episode) -> NoReturn:
+    def _stop_now(self, ep: Episode, asked: bool = False) -> NoReturn:
         """Checkpoint the episode in progress, then stop: the step that was running when the
-        signal came has finished, so the run resumes exactly where it was."""
+        signal came has finished (or `stop_at_frame` was reached: `asked`), so the run resumes
+        exactly where it was."""
         time_step = ep.time_step
         self.save_checkpoint(
             episode={
@@ -624,6 +628,12 @@ class Workspace:
             }
         )
         ckpt = self.run_dir / CHECKPOINT_NAME
+        if asked:
+            raise StoppedAsAsked(
+                f"{self.tag} stopped at frame {self.global_frame:,} "
+                f"(stop_at_frame={self.cfg.stop_at_frame}); checkpoint written to {ckpt}: run "
+                "the same command without stop_at_frame to go on from it"
+            )
         raise Preempted(
             f"{self.tag} stopped by {self.stop.name} at frame {self.global_frame:,}; "
             f"checkpoint written to {ckpt}: run the same command again to resume from it",
