@@ -15,6 +15,11 @@ starts (the snapshot loaded: the pretrained actor, with SR its query module and 
 by the snapshot's reward model, as the 10k numerator is. Nothing of the run is read but its
 config and its snapshot, nor written; a CSV row per run, with the run's `intr_return` over
 this normaliser where the run has finished.
+
+Snapshots are never committed, so a machine may lack some (a grid's arms pretrained on machines
+since lost). `--update` keeps the snapshot's figures of those runs' rows from the existing --out
+file (their result.json's columns read again, so a run finished since gets them) and computes
+the others; without it a missing snapshot is an error and nothing is written.
 """
 
 from __future__ import annotations
@@ -52,6 +57,10 @@ FIELDS = [
 ]
 
 
+class SnapshotMissing(Exception):
+    """The run's snapshot is not on this machine."""
+
+
 def snapshot_intrinsic_returns(cfg: DictConfig, episodes: int) -> list[float]:
     """The pretrained policy's intrinsic returns under its snapshot's reward model, for the
     finetuning run `cfg` describes (see the module doc)."""
@@ -61,6 +70,8 @@ def snapshot_intrinsic_returns(cfg: DictConfig, episodes: int) -> list[float]:
         ws = Workspace(cfg, tmp)
         if ws.pretrain or ws.snapshot is None:
             raise ValueError(f"{cfg.run_dir}: not a finetuning run from a snapshot")
+        if not Path(ws.snapshot).is_file():
+            raise SnapshotMissing(str(ws.snapshot))
         ws._build()
         seed_steps = ws.cfg.num_seed_frames // ws.action_repeat
         if ws.agent.method is not None:  # the finetuning skill, as the run's start sets it
@@ -94,18 +105,46 @@ def row(run_dir: Path, episodes: int) -> dict[str, object] | None:
         "snapshot_intr_return": mean,
         "snapshot_intr_return_se": se,
     }
-    result = run_dir / "result.json"
-    if result.is_file():
-        data = json.loads(result.read_text())
-        # What tells the report's variants apart (SR mode, the run name's SR settings, size).
-        out.update({k: data.get(k) for k in ("sr_mode", "run_name", "hidden_dim")})
-        forgetting = data.get("forgetting") or {}
-        value = forgetting.get("intr_return")
-        out["pretrain_intr_return"] = forgetting.get("pretrain_intr_return")
-        out["intr_return"] = value
-        out["intr_return_norm"] = forgetting.get("intr_return_norm")
-        out["intr_return_norm_snapshot"] = value / mean if value is not None and mean else None
+    out.update(result_fields(run_dir, mean))
     return out
+
+
+def result_fields(run_dir: Path, mean: float | None) -> dict[str, object]:
+    """What the run's result.json adds to its row, where it has finished, with `mean` the
+    snapshot normaliser."""
+    result = run_dir / "result.json"
+    if not result.is_file():
+        return {}
+    data = json.loads(result.read_text())
+    # What tells the report's variants apart (SR mode, the run name's SR settings, size).
+    out: dict[str, object] = {k: data.get(k) for k in ("sr_mode", "run_name", "hidden_dim")}
+    forgetting = data.get("forgetting") or {}
+    value = forgetting.get("intr_return")
+    out["pretrain_intr_return"] = forgetting.get("pretrain_intr_return")
+    out["intr_return"] = value
+    out["intr_return_norm"] = forgetting.get("intr_return_norm")
+    out["intr_return_norm_snapshot"] = value / mean if value is not None and mean else None
+    return out
+
+
+def _identity(run_dir: Path) -> dict[str, object]:
+    """What names a run's row (its settings, not its results)."""
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    return {"agent": cfg.agent.name, "sr": bool(cfg.sr.enabled), "task": cfg.task,
+            "seed": int(cfg.seed), "pretrain_frames": int(cfg.snapshot_ts)}  # fmt: skip
+
+
+def _key(r: dict[str, object] | dict[str, str]) -> tuple[str, ...]:
+    """A row's identity as the CSV writes it (a kept row's cells are strings)."""
+    return tuple(str(r[k]) for k in ("agent", "sr", "task", "seed", "pretrain_frames"))
+
+
+def _float(value: object) -> float | None:
+    try:
+        out = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(out) else out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,13 +152,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("root", type=Path)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument(
+        "--update", action="store_true", help="keep the --out rows of runs without a snapshot here"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes {args.episodes}: give at least 1")
+    kept: dict[tuple[str, ...], dict[str, str]] = {}
+    if args.update and args.out.is_file():
+        with args.out.open(newline="") as f:
+            kept = {_key(r): r for r in csv.DictReader(f)}
     runs = sorted(p.parent for p in args.root.rglob("config.yaml"))
-    rows = []
+    rows: list[dict[str, object]] = []
     for i, run_dir in enumerate(runs, 1):
-        found = row(run_dir, args.episodes)
+        try:
+            found = row(run_dir, args.episodes)
+        except SnapshotMissing as missing:
+            old = kept.get(_key(_identity(run_dir)))
+            if old is None:
+                how = ("and --out has no row of it to keep" if args.update
+                       else "pass --update to keep its row from an earlier --out")  # fmt: skip
+                print(f"snapshot_normaliser: error: {run_dir}: its snapshot {missing} is not on "
+                      f"this machine; {how}", file=sys.stderr)  # fmt: skip
+                return 1
+            # The snapshot's figures as computed where it was; the run's own from its result.
+            kept_row: dict[str, object] = dict(old)
+            kept_row.update(result_fields(run_dir, _float(old["snapshot_intr_return"])))
+            rows.append(kept_row)
+            print(f"[{i}/{len(runs)}] {run_dir}: kept from {args.out} (no snapshot here)")
+            continue
         if found is not None:
             rows.append(found)
             print(f"[{i}/{len(runs)}] {run_dir}: {found['snapshot_intr_return']:.1f}", flush=True)
@@ -137,9 +198,11 @@ def main(argv: list[str] | None = None) -> int:
     # `all` rows are: mean ± standard error.
     groups: dict[tuple[object, object, object], list[float]] = {}
     for r in rows:
-        value = r.get("intr_return_norm_snapshot")
-        if isinstance(value, float):
-            groups.setdefault((r["agent"], r["sr"], r["pretrain_frames"]), []).append(value)
+        value = _float(r.get("intr_return_norm_snapshot"))
+        if value is not None:
+            groups.setdefault(
+                (r["agent"], str(r["sr"]) == "True", int(str(r["pretrain_frames"]))), []
+            ).append(value)
     for (agent, sr, frames), values in sorted(groups.items(), key=str):
         mean, se = mean_se(values)
         name = f"{agent}{' + SR' if sr else ''} @ {frames}"

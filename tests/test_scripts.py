@@ -174,6 +174,54 @@ def test_a_prefix_rerun_is_compared_up_to_its_frame_only(tmp_path):
     assert difference(committed, changed, frames=1500).startswith("train.csv row 1 (train/")
 
 
+def test_snapshot_normaliser_update_keeps_the_rows_of_snapshots_not_on_this_machine(
+    tmp_path, monkeypatch, capsys
+):
+    """A run whose snapshot is gone: an error without --update (nothing written); with it, its
+    snapshot's figures from the earlier file and its result's read again (300 / 250), and the
+    other runs' rows computed (intr_return over the mean of the policy's returns: 300 / 150)."""
+    mod = load_script("snapshot_normaliser")
+    root = tmp_path / "root"
+    for name, sr in (("rnd", False), ("rnd_sr", True)):
+        run = root / name
+        run.mkdir(parents=True)
+        (run / "config.yaml").write_text(
+            f"phase: finetune\nforgetting: true\nagent:\n  name: rnd\nsr:\n  enabled: "
+            f"{str(sr).lower()}\ntask: quadruped_walk\nseed: 0\nsnapshot_ts: 100000\n"
+        )
+        forgetting = {"intr_return": 300.0, "pretrain_intr_return": 600.0, "intr_return_norm": 0.5}
+        (run / "result.json").write_text(json.dumps({"run_name": name, "forgetting": forgetting}))
+
+    def returns(cfg, episodes):
+        if not cfg.sr.enabled:
+            raise mod.SnapshotMissing("/gone/snapshot_100000.pt")
+        return [100.0, 200.0]
+
+    monkeypatch.setattr(mod, "snapshot_intrinsic_returns", returns)
+    out = tmp_path / "normaliser.csv"
+    assert mod.main([str(root), "--out", str(out)]) == 1
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert "/gone/snapshot_100000.pt is not on this machine; pass --update" in err
+    header = ",".join(mod.FIELDS)
+    out.write_text(f"{header}\n")  # no row to keep
+    assert mod.main([str(root), "--out", str(out), "--update"]) == 1
+    assert "--out has no row of it to keep" in capsys.readouterr().err
+    # Written before the RND run finished: its snapshot's figures, none of its result's.
+    earlier = "rnd,False,quadruped_walk,0,100000,,,,10,250.0,5.0,,,,"
+    out.write_text(f"{header}\n{earlier}\n")
+    assert mod.main([str(root), "--out", str(out), "--update"]) == 0
+    rows = {r["sr"]: r for r in csv.DictReader(out.open())}
+    now = "rnd,False,quadruped_walk,0,100000,,rnd,,10,250.0,5.0,600.0,300.0,0.5,1.2"
+    assert ",".join(rows["False"].values()) == now  # its result's columns read again
+    assert float(rows["True"]["snapshot_intr_return"]) == 150.0
+    assert float(rows["True"]["intr_return_norm_snapshot"]) == 2.0
+    printed = capsys.readouterr().out
+    assert "kept from" in printed
+    assert "rnd @ 100000: intr_return / snapshot normaliser 1.2" in printed
+    assert "rnd + SR @ 100000: intr_return / snapshot normaliser 2 " in printed
+
+
 #: The efficiency grid at a toy scale (docs/results.md's rehearsal): RND runs of 2000 frames.
 TOY_GRID = [
     "pretrain.num_train_frames=2000",
