@@ -35,6 +35,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from selfref import envs
+from selfref.errors import SnapshotNotFound
 from selfref.train.forgetting import policy_intrinsic_returns
 from selfref.train.workspace import Workspace
 
@@ -57,10 +58,6 @@ FIELDS = [
 ]
 
 
-class SnapshotMissing(Exception):
-    """The run's snapshot is not on this machine."""
-
-
 def snapshot_intrinsic_returns(cfg: DictConfig, episodes: int) -> list[float]:
     """The pretrained policy's intrinsic returns under its snapshot's reward model, for the
     finetuning run `cfg` describes (see the module doc)."""
@@ -70,8 +67,6 @@ def snapshot_intrinsic_returns(cfg: DictConfig, episodes: int) -> list[float]:
         ws = Workspace(cfg, tmp)
         if ws.pretrain or ws.snapshot is None:
             raise ValueError(f"{cfg.run_dir}: not a finetuning run from a snapshot")
-        if not Path(ws.snapshot).is_file():
-            raise SnapshotMissing(str(ws.snapshot))
         ws._build()
         seed_steps = ws.cfg.num_seed_frames // ws.action_repeat
         if ws.agent.method is not None:  # the finetuning skill, as the run's start sets it
@@ -167,13 +162,13 @@ def main(argv: list[str] | None = None) -> int:
     for i, run_dir in enumerate(runs, 1):
         try:
             found = row(run_dir, args.episodes)
-        except SnapshotMissing as missing:
+        except SnapshotNotFound as missing:  # the Workspace looks for it as the run starts
             old = kept.get(_key(_identity(run_dir)))
             if old is None:
                 how = ("and --out has no row of it to keep" if args.update
                        else "pass --update to keep its row from an earlier --out")  # fmt: skip
-                print(f"snapshot_normaliser: error: {run_dir}: its snapshot {missing} is not on "
-                      f"this machine; {how}", file=sys.stderr)  # fmt: skip
+                print(f"snapshot_normaliser: error: {run_dir}: its snapshot {missing.path} is "
+                      f"not on this machine; {how}", file=sys.stderr)  # fmt: skip
                 return 1
             # The snapshot's figures as computed where it was; the run's own from its result.
             kept_row: dict[str, object] = dict(old)

@@ -180,6 +180,8 @@ def test_snapshot_normaliser_update_keeps_the_rows_of_snapshots_not_on_this_mach
     """A run whose snapshot is gone: an error without --update (nothing written); with it, its
     snapshot's figures from the earlier file and its result's read again (300 / 250), and the
     other runs' rows computed (intr_return over the mean of the policy's returns: 300 / 150)."""
+    from selfref.errors import SnapshotNotFound
+
     mod = load_script("snapshot_normaliser")
     root = tmp_path / "root"
     for name, sr in (("rnd", False), ("rnd_sr", True)):
@@ -194,7 +196,7 @@ def test_snapshot_normaliser_update_keeps_the_rows_of_snapshots_not_on_this_mach
 
     def returns(cfg, episodes):
         if not cfg.sr.enabled:
-            raise mod.SnapshotMissing("/gone/snapshot_100000.pt")
+            raise SnapshotNotFound("snapshot not found: ...", "/gone/snapshot_100000.pt")
         return [100.0, 200.0]
 
     monkeypatch.setattr(mod, "snapshot_intrinsic_returns", returns)

@@ -10,6 +10,14 @@ class ConfigError(ValueError):
     """Bad user input: a one-line message naming the bad value and the valid choices."""
 
 
+class SnapshotNotFound(ConfigError):
+    """The snapshot a finetuning run starts from is not there (`path`)."""
+
+    def __init__(self, message: str, path: str) -> None:
+        super().__init__(message)
+        self.path = path
+
+
 def interval_text(low: float, high: float, low_in: bool, high_in: bool) -> str:
     """`(0, inf)`, `(0, 1]`: an interval as the one-line errors write it."""
     return f"{'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from selfref import envs
-from selfref.errors import ConfigError
+from selfref.errors import ConfigError, SnapshotNotFound
 from selfref.sr import SRConfig
 from selfref.utils import atomic_torch_save, verified_torch_load
 
@@ -92,7 +92,7 @@ def load_snapshot(
             else f"run `selfref pretrain agent={agent} domain={domain}` first, "
             "or pass snapshot=<path>"
         )
-        raise ConfigError(f"snapshot not found: {path}; {where}")
+        raise SnapshotNotFound(f"snapshot not found: {path}; {where}", str(path))
     snap = verified_torch_load(
         path, "delete it and rerun its pretraining, or choose another snapshot", weights_only=True
     )
