@@ -359,9 +359,10 @@ class DDPG:
         self, obs: Tensor, skill: Tensor | None, refs: Tensor | None, critic: Critic
     ) -> tuple[Tensor | None, Tensor | None]:
         """The actor's and `critic`'s extra-input terms at `obs` (the target critic's at the next
-        state, the stepped critic's for the actor's step). Both modules read [obs, skill] and the
-        same inputs, so the add-on may compute them together (SR: one attention with their heads
-        side by side, `ExtraInput.project_many`: the retrieved states are read once)."""
+        state; the stepped critic's for the compiled actor's step). Both modules read [obs,
+        skill] and the same inputs, so the add-on may compute them together (SR: one attention
+        with their heads side by side, `ExtraInput.project_many`: the retrieved states are read
+        once)."""
         actor_agg, critic_agg = self.actor.aggregator, critic.aggregator
         wa, wc = self.actor.ref_weight, critic.heads.ref_weight
         if refs is None or actor_agg is None or critic_agg is None or wa is None or wc is None:

@@ -20,8 +20,8 @@ states. Both ends are linear in the parameters, so they fold (`Folded`): the que
 one (in_dim → H·(obs + D)) map, the value side, with the output projection and the consumer's
 weight, into one (H·(obs + D) → out) map. `project_many` then evaluates several aggregators
 that attend from the same input to the same states (the actor's and the target critic's, on
-the next state; the actor's and the stepped critic's in the actor's step) as one attention with
-their heads side by side.
+the next state; under `compile=true` also the actor's and the stepped critic's in the actor's
+step) as one attention with their heads side by side.
 
 `encoder="mlp"` gives K/V encoders with a hidden layer, computed token by token.
 """
