@@ -505,6 +505,7 @@ class Workspace:
         cfg, agent, replay, c = self.cfg, self.agent, self.replay, self.counters
         seed_steps = cfg.num_seed_frames // self.action_repeat
         update_every, batch_size = cfg.ddpg.update_every_steps, cfg.ddpg.batch_size
+        stop_at = cfg.stop_at_frame
         clock = time.perf_counter
         self._start_time = clock()
         for hook in self.hooks:
@@ -513,7 +514,7 @@ class Workspace:
         while self.global_frame < cfg.num_train_frames:
             if ep.steps == 0:
                 self._evaluate_if_due(ep)
-            if cfg.stop_at_frame and self.global_frame >= cfg.stop_at_frame:
+            if stop_at and self.global_frame >= stop_at:
                 self._stop_now(ep, asked=True)  # after the evaluation due at this frame
             t0 = clock()
             self._at("before_act", ep, c.global_step)
