@@ -34,7 +34,7 @@ import argparse
 import csv
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -176,11 +176,9 @@ def forgetting(report: Report, arm: str, key: str, task: str | None = None) -> M
     return mean_se(values)
 
 
-def snapshot_normalised(path: Path, arm: str) -> MeanSE | None:
-    """2b′: the arm's 10k intrinsic return over the snapshot normaliser, pooled, from
-    scripts/snapshot_normaliser.py's CSV (finished runs of the arm's default settings, told
-    apart from ablations as the report does). ValueError on two rows for one run."""
-    values: dict[tuple[str, int], float] = {}
+def normaliser_rows(path: Path, arm: str) -> Iterator[dict[str, str]]:
+    """scripts/snapshot_normaliser.py's CSV rows of the arm's finished runs (its default
+    settings, told apart from ablations as the report does)."""
     with path.open(newline="") as f:
         for row in csv.DictReader(f):
             if not row.get("intr_return_norm_snapshot"):
@@ -194,12 +192,19 @@ def snapshot_normalised(path: Path, arm: str) -> MeanSE | None:
             sr = row["sr"] == "True"
             mode = (data["sr_mode"] or "query") if sr else None
             group = Group(row["agent"], sr, mode, int(row["pretrain_frames"]), variant_of(data))
-            if not _is_arm(group, arm):
-                continue
-            key = (row["task"], int(row["seed"]))
-            if key in values:
-                raise ValueError(f"{path}: two rows for {arm} on {key[0]} seed {key[1]}")
-            values[key] = float(row["intr_return_norm_snapshot"])
+            if _is_arm(group, arm):
+                yield row
+
+
+def snapshot_normalised(path: Path, arm: str) -> MeanSE | None:
+    """2b′: the arm's 10k intrinsic return over the snapshot normaliser, pooled.
+    ValueError on two rows for one run."""
+    values: dict[tuple[str, int], float] = {}
+    for row in normaliser_rows(path, arm):
+        key = (row["task"], int(row["seed"]))
+        if key in values:
+            raise ValueError(f"{path}: two rows for {arm} on {key[0]} seed {key[1]}")
+        values[key] = float(row["intr_return_norm_snapshot"])
     return mean_se(values)
 
 

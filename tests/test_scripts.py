@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from helpers import load_script
 
@@ -509,6 +510,52 @@ def test_efficiency_verdicts_refuse_bad_input_in_one_line(tmp_path, capsys):
     assert verdicts.main([str(tmp_path / "runs"), "--normaliser", str(twice)]) == 2
     err = capsys.readouterr().err.strip()
     assert "two rows for RND + SR on quadruped_run seed 1" in err and "\n" not in err
+
+
+# ------------------------------------------------------------------ efficiency_diagnostics.py
+def test_efficiency_diagnostics_seed_share_is_the_seeds_part_of_the_spread():
+    diagnostics = load_script("efficiency_diagnostics")
+    # Task means removed: [[.5, .5], [-.5, -.5]], all of it the seed's.
+    assert diagnostics.seed_effect(np.array([[1.0, 1.0], [0.0, 0.0]])) == pytest.approx(1.0)
+    # [[.5, -.5], [-.5, .5]]: each seed's mean is 0, none of it the seed's.
+    assert diagnostics.seed_effect(np.array([[1.0, 0.0], [0.0, 1.0]])) == pytest.approx(0.0)
+    # [[1, 0], [-1, 0]] (task means 0): seed means ±0.5, 2·(0.25 + 0.25) of 2.
+    assert diagnostics.seed_effect(np.array([[1.0, 0.0], [-1.0, 0.0]])) == pytest.approx(0.5)
+
+
+def test_efficiency_diagnostics_tables_from_hand_built_runs(tmp_path, capsys):
+    """RND scores 0.2/0.5/0.8 of expert by seed and its KL rises with the seed (so the seed
+    explains everything and the correlation is 1); each run's train.csv: four seed-frame
+    episodes (intrinsic return 10, 20, 30, 40, no KL), then episodes 5 and 6 (KL 100, 300;
+    intrinsic return 500, 700). The normaliser: the pretrained policy's own return 50 + seed."""
+    diagnostics = load_script("efficiency_diagnostics")
+    runs = tmp_path / "runs"
+    _verdict_arm(runs, "rnd", False, 100_000, lambda s: (0.2, 0.5, 0.8)[s],
+                 lambda i: {"kl_mean": 100.0 + i % 3, "intr_return": 600.0 + i,
+                            "pretrain_intr_return": 900.0})  # fmt: skip
+    rows = ["frame,step,episode,episode_length,train/intr_return,forget/kl"]
+    rows += [f"{e * 1000},{e * 1000},{e},1000,{10 * e}," for e in (1, 2, 3, 4)]
+    rows += ["5000,5000,5,1000,500,100", "6000,6000,6,1000,700,300"]
+    for csv_path in runs.glob("*/rnd-h256/pt100000/seed*"):
+        (csv_path / "train.csv").write_text("\n".join(rows) + "\n")
+    normaliser = tmp_path / "n.csv"
+    lines = ["agent,sr,task,seed,pretrain_frames,sr_mode,run_name,hidden_dim,"
+             "snapshot_intr_return,intr_return_norm_snapshot"]  # fmt: skip
+    lines += [f"rnd,False,{t},{s},100000,,rnd,256,{50 + s},1.0"
+              for t in QUADRUPED_EXPERT for s in range(3)]  # fmt: skip
+    normaliser.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "d" / "diagnostics.md"
+    assert diagnostics.main([str(runs), "--normaliser", str(normaliser), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert capsys.readouterr().out == text + "\n"
+    assert "| RND | 0.200 [4] | 0.500 [4] | 0.800 [4] | 1.00 | 1.00 [12] |" in text
+    kl, intr, refs = [line for line in text.splitlines() if line.startswith("| RND |")][1:4]
+    assert kl == "| RND | – | 100 ± 0 [12] | 300 ± 0 [12] | – | – |"
+    assert intr == "| RND | 25 ± 0 [12] | 500 ± 0 [12] | 700 ± 0 [12] | – | – |"
+    se = np.std(np.arange(12.0), ddof=1) / math.sqrt(12)  # intr_return 600 … 611
+    assert refs == f"| RND | 606 ± {se:.0f} [12] | 51 ± 1 [3] | 900 ± 0 [3] |"
+    assert "| RND + SR | – | – | – | – | – |" in text  # no runs
+    assert (out.parent / "diagnostics.png").stat().st_size > 10_000
 
 
 def _grid_runs(root: Path) -> dict[str, Any]:
