@@ -22,6 +22,10 @@ made by its pretraining in full.
 
     python scripts/rerun.py efficiency_quadruped results/efficiency_quadruped/runs \
         pretrain/quadruped/rnd_sr/seed0 --root /tmp/rerun --frames 12010 torch_threads=1
+
+`--measure KEY=VALUE` adds a setting that only measures (MEASURES: `forgetting_own_retrieval`,
+the split of the SR KL) to the named runs; the comparison leaves it and its columns out, so the
+rerun both checks the run and records the measure.
 """
 
 from __future__ import annotations
@@ -46,6 +50,9 @@ def rows(path: Path) -> list[dict[str, str]]:
 
 #: Settings that name where a run lives or when it stops (`--frames`), not what it computes.
 PLACES = ("root_dir", "run_dir", "pretrain_dir", "stop_at_frame")
+#: Settings that only measure (`--measure`), with the train.csv columns they add: a rerun with
+#: one must still match, those columns aside (each is tested to leave the run unchanged).
+MEASURES = {"forgetting_own_retrieval": ("forget/kl_own", "forget/kl_refs")}
 
 
 def flatten(node: object, prefix: str = "") -> dict[str, object]:
@@ -65,14 +72,18 @@ def settings(path: Path) -> dict[str, object]:
     return {k: v for k, v in flatten(yaml.safe_load(path.read_text())).items() if k not in PLACES}
 
 
-def difference(committed: Path, rerun: Path, frames: int | None = None) -> str | None:
+def difference(
+    committed: Path, rerun: Path, frames: int | None = None, measures: tuple[str, ...] = ()
+) -> str | None:
     """The first way `rerun`'s outputs differ from `committed`'s (None when they match): each
     CSV cell as written (floats as repr writes them, so equal means bit-equal), and the score.
-    With `frames`, only the CSV rows up to that frame (a rerun's first frames, `--frames`)."""
+    With `frames`, only the CSV rows up to that frame (a rerun's first frames, `--frames`);
+    `measures` (MEASURES' keys the rerun set) and their columns are left out."""
+    added = {column for key in measures for column in MEASURES[key]}
     if (committed / "config.yaml").exists() and (rerun / "config.yaml").exists():
         a, b = settings(committed / "config.yaml"), settings(rerun / "config.yaml")
         # A key only the rerun has is a setting added since, at its default (the old behaviour).
-        changed = sorted(k for k in a if a[k] != b.get(k))
+        changed = sorted(k for k in a if a[k] != b.get(k) and k not in measures)
         if changed:
             k = changed[0]
             return f"config.yaml: {k}={b.get(k)!r}, committed {a.get(k)!r} (set it as the grid ran)"
@@ -82,6 +93,7 @@ def difference(committed: Path, rerun: Path, frames: int | None = None) -> str |
         if not (rerun / name).exists():
             return f"the rerun wrote no {name}"
         a, b = rows(committed / name), rows(rerun / name)
+        b = [{k: v for k, v in r.items() if k not in added} for r in b]
         if frames is not None:
             a, b = ([r for r in x if float(r["frame"]) <= frames] for x in (a, b))
         if len(a) != len(b):
@@ -127,6 +139,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--frames", type=int, metavar="N",
                    help="rerun only the named runs' first N frames and compare their rows up "
                         "to frame N")  # fmt: skip
+    p.add_argument("--measure", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"a setting that only measures, for the named runs: {', '.join(MEASURES)} "
+                        "(its columns are left out of the comparison)")  # fmt: skip
     args, rest = p.parse_known_args(argv)  # items after --root come back here
     if any(r.startswith("-") for r in rest):
         p.error(f"unrecognized arguments: {' '.join(r for r in rest if r.startswith('-'))}")
@@ -141,6 +156,12 @@ def main(argv: list[str]) -> None:
         sys.exit(f"rerun: error: --frames {args.frames}: a number of frames >= 1")
     if any(o.split("=", 1)[0].lstrip("+~") == "stop_at_frame" for o in overrides):
         sys.exit("rerun: error: stop_at_frame is set by --frames")
+    measures: list[str] = []
+    for item in args.measure:
+        key = item.split("=", 1)[0]
+        if "=" not in item or key not in MEASURES:
+            sys.exit(f"rerun: error: --measure {item!r}: one of {', '.join(MEASURES)} as KEY=VALUE")
+        measures.append(key)
     missing = [r for r in runs if not (args.committed / r).is_dir()]
     if missing:
         sys.exit(f"rerun: error: no committed run {args.committed / missing[0]}")
@@ -172,11 +193,14 @@ def main(argv: list[str]) -> None:
                     "writes: name the whole grid, or put the snapshot there"
                 )
             todo.append(("for its snapshot", producer))
+        extra = [*args.measure]
         if args.frames is not None:  # the named run itself, stopped at that frame
-            prefix = run.with_override(f"stop_at_frame={args.frames}")
+            extra.append(f"stop_at_frame={args.frames}")
+        for item in extra:
+            changed = run.with_override(item)
             if id(run) in committed_rel:
-                committed_rel[id(prefix)] = committed_rel[id(run)]
-            run = prefix
+                committed_rel[id(changed)] = committed_rel[id(run)]
+            run = changed
         todo.append(("", run))
     if args.frames is not None:
         cut = {r.key for why, r in todo if not why}
@@ -193,7 +217,7 @@ def main(argv: list[str]) -> None:
             continue
         old = settings(args.committed / committed_rel[id(run)] / "config.yaml")
         new = planned_settings(run)
-        changed = [k for k in old if k in new and old[k] != new[k]]
+        changed = [k for k in old if k in new and old[k] != new[k] and k not in measures]
         # A setting the committed run did not have ran at its default: setting it is a change.
         for item in overrides:
             key = item.split("=", 1)[0].lstrip("+~").removeprefix(f"{run.phase}.")
@@ -217,7 +241,7 @@ def main(argv: list[str]) -> None:
         if rel is None:
             continue  # a pretraining run that was not asked for and is not committed
         frames = args.frames if run.sets("stop_at_frame") else None
-        found = difference(args.committed / rel, run.run_dir, frames)
+        found = difference(args.committed / rel, run.run_dir, frames, tuple(measures))
         same = "matches the committed run" + (f" up to frame {frames:,}" if frames else "")
         print(f"rerun: {rel}: {same if found is None else found}")
         failed += found is not None

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import TINY, compose_cfg
+from conftest import TINY, TINY_SR, compose_cfg
 from helpers import load_script
 
 from selfref.agents.ddpg import Actor
@@ -52,10 +52,58 @@ def test_policy_drift_is_the_gaussian_kl_step_by_step():
             pt = torch.distributions.Normal(drift.frozen(o), std)
         want.append(float(torch.distributions.kl_divergence(ft, pt).sum()))
         assert drift.step(actor, o, None, None, std) == pytest.approx(want[-1], rel=1e-5)
-    assert drift.end_episode() == pytest.approx(np.mean(want), rel=1e-5)
-    assert drift.end_episode() is None  # nothing since
+    assert drift.end_episode() == {"kl": pytest.approx(np.mean(want), rel=1e-5)}
+    assert drift.end_episode() == {}  # nothing since
     assert drift.mean == pytest.approx(np.mean(want), rel=1e-5)
     assert all(not p.requires_grad for p in drift.frozen.parameters())
+
+
+class _ReadsRefs(torch.nn.Module):
+    """An actor whose mean is known by hand: tanh(w·obs + the mean of its references)."""
+
+    def __init__(self, w: float) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.tensor(w))
+
+    def forward(self, obs, skill, refs):
+        return torch.tanh(self.w * obs + refs.mean(dim=1))
+
+
+def test_policy_drift_splits_the_kl_by_whose_references_the_frozen_actor_reads():
+    """`forgetting_own_retrieval`: beside the reported KL (both actors on the finetuning
+    agent's references r), `own` compares the live actor on r with the frozen actor on the
+    pretrained agent's own references r′, and `refs` the frozen actor on r with itself on r′."""
+    actor = _ReadsRefs(0.5)
+    drift = PolicyDrift(actor)  # frozen at w 0.5
+    with torch.no_grad():
+        actor.w.fill_(-0.25)  # finetuning moved it
+    std = 0.2
+    rng = np.random.default_rng(0)
+    sums = {"kl": [], "own": [], "refs": []}
+    for i in range(4):
+        obs = torch.as_tensor(rng.standard_normal((1, 3)), dtype=torch.float32)
+        r = torch.as_tensor(rng.standard_normal((1, 5, 3)), dtype=torch.float32)
+        r_own = torch.as_tensor(rng.standard_normal((1, 5, 3)), dtype=torch.float32)
+        mu = np.tanh(-0.25 * obs.numpy() + r.numpy().mean(axis=1))
+        pt = np.tanh(0.5 * obs.numpy() + r.numpy().mean(axis=1))
+        pt_own = np.tanh(0.5 * obs.numpy() + r_own.numpy().mean(axis=1))
+        want = {"kl": ((mu - pt) ** 2).sum() / (2 * std**2),
+                "own": ((mu - pt_own) ** 2).sum() / (2 * std**2),
+                "refs": ((pt - pt_own) ** 2).sum() / (2 * std**2)}  # fmt: skip
+        own = r_own if i < 3 else None  # the last step without: `own` and `refs` skip it
+        assert drift.step(actor, obs, None, r, std, own) == pytest.approx(want["kl"], rel=1e-5)
+        for part in sums:
+            if part == "kl" or own is not None:
+                sums[part].append(want[part])
+    means = drift.end_episode()
+    assert means == {part: pytest.approx(np.mean(v), rel=1e-5) for part, v in sums.items()}
+    assert drift.mean == pytest.approx(np.mean(sums["kl"]), rel=1e-5)
+    assert drift.part_mean("own") == pytest.approx(np.mean(sums["own"]), rel=1e-5)
+    assert drift.part_mean("refs") == pytest.approx(np.mean(sums["refs"]), rel=1e-5)
+    # The sums travel with a checkpoint.
+    again = PolicyDrift(actor)
+    again.load_state_dict(drift.state_dict())
+    assert again.part_mean("refs") == drift.part_mean("refs") and again.mean == drift.mean
 
 
 def test_intrinsic_return_sums_the_reward_over_the_episode():
@@ -119,6 +167,38 @@ def test_finetuning_measures_forgetting_without_changing_the_run(pretrained, tmp
     plain, _ = _finetune(pretrained, f"hydra.run.dir={tmp_path}", f"run_dir={tmp_path / 'plain'}")
     assert "forgetting" not in plain
     assert plain["eval_returns"] == result["eval_returns"]
+
+
+def test_own_retrieval_splits_the_sr_kl_without_changing_the_run(tmp_path):
+    """With SR: `forgetting_own_retrieval=true` adds `forget/kl_own` and `forget/kl_refs`
+    and changes nothing else (the run, its KL, its scores); the pretrained agent's own
+    references differ from the finetuning agent's, so the frozen actor's `refs` part is not
+    zero; without SR the setting is refused in one line."""
+    sr = ["sr=on", *TINY_SR]
+    cfg = compose_cfg("pretrain", ["agent=rnd", f"root_dir={tmp_path}", *PRE, *TINY, *sr])
+    Workspace(cfg, cfg.run_dir).run()
+    runs = {}
+    for name, extra in (("plain", []), ("own", ["forgetting_own_retrieval=true"])):
+        over = [f"run_dir={tmp_path / name}", "forgetting=true", "forgetting_step=500", *extra]
+        runs[name] = _finetune(tmp_path, *sr, *over)
+    (plain, plain_train), (own, own_train) = runs["plain"], runs["own"]
+    assert own["eval_returns"] == plain["eval_returns"]
+    shared = [c for c in plain_train.columns if c not in ("fps", "total_time")
+              and not c.startswith(("time/", "sr/retrieval_ms"))]  # fmt: skip
+    pd.testing.assert_frame_equal(own_train[shared], plain_train[shared])
+    assert {"forget/kl_own", "forget/kl_refs"} <= set(own_train.columns)
+    assert "forget/kl_own" not in plain_train.columns
+    f = own["forgetting"]
+    assert f["kl_mean"] == plain["forgetting"]["kl_mean"]
+    assert f["kl_mean_refs"] > 0 and np.isfinite(f["kl_mean_own"])
+    # Over the same acting steps as the KL (250 in episode 1, 500 in episode 2).
+    refs = own_train["forget/kl_refs"].to_numpy()
+    assert f["kl_mean_refs"] == pytest.approx((refs[0] * 250 + refs[1] * 500) / 750, rel=1e-6)
+    assert "kl_mean_own" not in plain["forgetting"]
+    bad = compose_cfg("finetune", ["agent=rnd", f"root_dir={tmp_path}", *FIN,
+                                   "forgetting=true", "forgetting_own_retrieval=true"])  # fmt: skip
+    with pytest.raises(ConfigError, match=r"forgetting_own_retrieval=true .* sr=off\)$"):
+        Workspace(bad, bad.run_dir)
 
 
 def test_forgetting_needs_a_pretrained_policy(tmp_path):

@@ -159,6 +159,36 @@ def test_rerun_compares_a_rerun_cell_for_cell_apart_from_the_clock(tmp_path):
     assert difference(committed, newer) == "the rerun wrote no eval.csv"
 
 
+def test_a_rerun_with_a_measuring_setting_is_compared_without_it(tmp_path, capsys):
+    """`--measure forgetting_own_retrieval=true`: the setting and the columns it adds are left
+    out of the comparison (a committed run that had it at false still matches); any other added
+    column, or a cell of a shared one, still differs; an unknown key is refused in one line."""
+    rerun = load_script("rerun")
+    committed = _run_outputs(tmp_path / "committed")
+    (committed / "config.yaml").write_text("seed: 0\nforgetting_own_retrieval: false\n")
+    measured = _run_outputs(tmp_path / "measured")
+    (measured / "config.yaml").write_text("seed: 0\nforgetting_own_retrieval: true\n")
+    (measured / "train.csv").write_text(
+        "frame,fps,time/update_ms,train/critic_loss,forget/kl_own,forget/kl_refs\n"
+        "1000,40.0,3,0.25,7.5,2.5\n"
+    )
+    measures = ("forgetting_own_retrieval",)
+    assert rerun.difference(committed, measured, measures=measures) is None
+    assert rerun.difference(committed, measured).startswith("config.yaml: forgetting_own")
+    (committed / "config.yaml").write_text("seed: 0\n")
+    assert rerun.difference(committed, measured) == (
+        "train.csv row 1: columns ['forget/kl_own', 'forget/kl_refs'] in only one"
+    )
+    other = _run_outputs(tmp_path / "other")
+    (other / "train.csv").write_text(
+        "frame,fps,time/update_ms,train/critic_loss,forget/kl_own,train/new\n1000,40,3,0.25,1,2\n"
+    )
+    found = rerun.difference(committed, other, measures=measures)
+    assert found == "train.csv row 1: columns ['train/new'] in only one"
+    with pytest.raises(SystemExit, match=r"--measure 'stddev=1': one of forgetting_own_retrieval"):
+        rerun.main(["g", str(committed), "x", "--root", str(tmp_path), "--measure", "stddev=1"])
+
+
 def test_a_prefix_rerun_is_compared_up_to_its_frame_only(tmp_path):
     """`--frames`: the committed rows after the prefix's frame and the score are not compared;
     a committed row within it that the prefix lacks, or a differing cell, is a difference."""

@@ -197,6 +197,11 @@ class FinetuneConfig(CommonConfig):
     #: pretraining mean.
     forgetting: bool = False
     forgetting_step: int = at_least(0, 10_000)
+    #: A diagnostic of the KL with SR (needs forgetting=true, sr=on): also the KL from the
+    #: pretrained agent with its own retrieval (the snapshot's query policy and memory) and the
+    #: frozen actor's change from the references alone (`forget/kl_own`, `forget/kl_refs`).
+    #: Measured on forked generators: the run is the same with it.
+    forgetting_own_retrieval: bool = False
     run_dir: str = (
         "${root_dir}/finetune/${task}/${run_name:${agent.name},${sr}}"
         "/pt${pt_frames:${agent.name},${snapshot_ts}}/seed${seed}"

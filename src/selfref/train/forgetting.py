@@ -84,51 +84,121 @@ class IntrinsicReturn:
 
 
 class PolicyDrift:
-    """KL of the finetuning policy from the frozen pretrained one, step by step."""
+    """KL of the finetuning policy from the frozen pretrained one, step by step.
+
+    With `own_refs` (the diagnostic `forgetting_own_retrieval`, SR only) two more, on the same
+    steps: `own`, from the pretrained agent as a whole (the frozen actor on the references the
+    snapshot's own query policy retrieves from the snapshot's memory), and `refs`, the frozen
+    actor on the finetuning agent's references against its own: how far the references alone
+    move it. The reported KL (both actors on the finetuning agent's references) counts neither
+    a change of retrieval nor the frozen actor's response to references it never saw."""
+
+    PARTS = ("kl", "own", "refs")
 
     def __init__(self, actor: Actor) -> None:
         self.frozen = copy.deepcopy(actor).requires_grad_(False).eval()
-        self.total, self.steps = 0.0, 0
-        self.episode_total, self.episode_steps = 0.0, 0
+        self.totals = dict.fromkeys(self.PARTS, 0.0)
+        self.episode_totals = dict.fromkeys(self.PARTS, 0.0)
+        self.steps = self.episode_steps = 0
+        self.own_steps = self.episode_own_steps = 0
+
+    @property
+    def total(self) -> float:
+        return self.totals["kl"]
 
     def step(
-        self, actor: Actor, obs: Tensor, skill: Tensor | None, refs: Tensor | None, std: float
+        self,
+        actor: Actor,
+        obs: Tensor,
+        skill: Tensor | None,
+        refs: Tensor | None,
+        std: float,
+        own_refs: Tensor | None = None,
     ) -> float:
         with torch.inference_mode():
-            gap = actor(obs, skill, refs) - self.frozen(obs, skill, refs)
-            kl = float(gap.square().sum()) / (2.0 * std**2)
-        self.total += kl
+            mu = actor(obs, skill, refs)
+            frozen = self.frozen(obs, skill, refs)
+            kls = {"kl": float((mu - frozen).square().sum()) / (2.0 * std**2)}
+            if own_refs is not None:
+                own = self.frozen(obs, skill, own_refs)
+                kls["own"] = float((mu - own).square().sum()) / (2.0 * std**2)
+                kls["refs"] = float((frozen - own).square().sum()) / (2.0 * std**2)
+                self.own_steps += 1
+                self.episode_own_steps += 1
+        for part, value in kls.items():
+            self.totals[part] += value
+            self.episode_totals[part] += value
         self.steps += 1
-        self.episode_total += kl
         self.episode_steps += 1
-        return kl
+        return kls["kl"]
 
-    def end_episode(self) -> float | None:
-        """The finished episode's mean KL."""
-        if not self.episode_steps:
-            return None
-        mean = self.episode_total / self.episode_steps
-        self.episode_total, self.episode_steps = 0.0, 0
-        return mean
+    def end_episode(self) -> dict[str, float]:
+        """The finished episode's mean KL (`kl`; with own references also `own`, `refs`)."""
+        means: dict[str, float] = {}
+        if self.episode_steps:
+            means["kl"] = self.episode_totals["kl"] / self.episode_steps
+        if self.episode_own_steps:
+            for part in ("own", "refs"):
+                means[part] = self.episode_totals[part] / self.episode_own_steps
+        self.episode_totals = dict.fromkeys(self.PARTS, 0.0)
+        self.episode_steps = self.episode_own_steps = 0
+        return means
 
     @property
     def mean(self) -> float | None:
-        return self.total / self.steps if self.steps else None
+        return self.totals["kl"] / self.steps if self.steps else None
+
+    def part_mean(self, part: str) -> float | None:
+        """`own` or `refs` over the steps they were measured on (None without them)."""
+        return self.totals[part] / self.own_steps if self.own_steps else None
 
     def state_dict(self) -> dict[str, Any]:
         # The frozen actor is the snapshot's, which the run reloads; only the sums travel (the
         # episode's too: a stop signal checkpoints mid-episode).
-        return {
-            "total": self.total,
+        state: dict[str, Any] = {
+            "total": self.totals["kl"],
             "steps": self.steps,
-            "episode_total": self.episode_total,
+            "episode_total": self.episode_totals["kl"],
             "episode_steps": self.episode_steps,
         }
+        if self.own_steps or self.episode_own_steps:
+            state["own"] = {
+                "totals": dict(self.totals),
+                "episode_totals": dict(self.episode_totals),
+                "steps": self.own_steps,
+                "episode_steps": self.episode_own_steps,
+            }
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.total, self.steps = float(state["total"]), int(state["steps"])
-        self.episode_total = float(state.get("episode_total", 0.0))
+        self.totals["kl"], self.steps = float(state["total"]), int(state["steps"])
+        self.episode_totals["kl"] = float(state.get("episode_total", 0.0))
         self.episode_steps = int(state.get("episode_steps", 0))
+        own = state.get("own")
+        if own:
+            for part in ("own", "refs"):
+                self.totals[part] = float(own["totals"][part])
+                self.episode_totals[part] = float(own["episode_totals"][part])
+            self.own_steps, self.episode_own_steps = int(own["steps"]), int(own["episode_steps"])
+
+
+def frozen_retrieval(sr: SelfReference) -> SelfReference:
+    """The pretrained agent's own retrieval for `PolicyDrift`'s `own` parts: a second
+    Self-Reference holding the snapshot's query policy and memory, which nothing updates (call
+    it right after the snapshot is loaded, before finetuning adds to the memory)."""
+    cfg = sr.cfg
+    devices = [sr.device.index or 0] if sr.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):  # its query network's initial draw
+        own = SelfReference(cfg, sr.obs_dim, sr.skill_dim, sr.device, cfg.window + cfg.D - 1)
+    own.load_snapshot(sr.snapshot_state_dict())
+    return own
+
+
+def own_references(own: SelfReference, obs: np.ndarray, skill: np.ndarray | None) -> Tensor:
+    """What the pretrained agent would attend to at `obs`: its query policy's sampled query (as
+    finetuning queries) searched in its own memory; nothing is stored or recorded."""
+    ids, _ = own.retrieve(obs, skill, explore=True, store=False, record=False)
+    return own.act_inputs(ids, evaluating=False)
 
 
 def policy_intrinsic_returns(

@@ -42,7 +42,7 @@ from selfref.envs.wrapper import TimeStep
 from selfref.replay import Batch, ReplayBuffer
 from selfref.sr import SelfReference
 from selfref.sr.module import ppo_iterations
-from selfref.train.forgetting import IntrinsicReturn, PolicyDrift
+from selfref.train.forgetting import IntrinsicReturn, PolicyDrift, own_references
 
 Metrics = dict[str, float]
 
@@ -198,8 +198,11 @@ class ForgettingProbes(Hook):
         forgetting: bool,
         forgetting_step: int,
         seed_steps: int,
+        own: SelfReference | None = None,
     ) -> None:
         self.agent = agent
+        #: The snapshot's own retrieval (the diagnostic `forgetting_own_retrieval`).
+        self.own = own
         self.pretrain, self.forgetting = pretrain, forgetting
         self.forgetting_step, self.seed_steps = forgetting_step, seed_steps
         self.intrinsic = IntrinsicReturn(reward_fn, agent.device)
@@ -214,8 +217,11 @@ class ForgettingProbes(Hook):
         with self._forked_rng():  # the `noise` ablation draws its reference vector anew
             obs = torch.as_tensor(ep.time_step.observation, device=agent.device).unsqueeze(0)
             refs = agent.extra.act_inputs(ep.keys, evaluating=False) if agent.extra else None
+            own_refs = None
+            if self.own is not None:
+                own_refs = own_references(self.own, ep.time_step.observation, ep.meta.get("skill"))
             std = agent.stddev(step)
-            self.drift.step(agent.actor, obs, agent._skill_tensor(ep.meta), refs, std)
+            self.drift.step(agent.actor, obs, agent._skill_tensor(ep.meta), refs, std, own_refs)
         return {}
 
     def after_step(
@@ -235,9 +241,8 @@ class ForgettingProbes(Hook):
             if due and self.at is None:
                 self.at = {"step": step, "intr_return": value}
         if self.drift is not None:
-            kl = self.drift.end_episode()
-            if kl is not None:
-                metrics["forget/kl"] = kl
+            for part, value in self.drift.end_episode().items():
+                metrics["forget/kl" if part == "kl" else f"forget/kl_{part}"] = value
         return metrics
 
     def result(self, pretrain_mean: float | None) -> dict[str, Any]:
@@ -246,9 +251,13 @@ class ForgettingProbes(Hook):
         assert self.drift is not None
         at = self.at or {}
         value = at.get("intr_return")
+        own = {}
+        if self.own is not None:  # the diagnostic's two parts
+            own = {f"kl_mean_{part}": self.drift.part_mean(part) for part in ("own", "refs")}
         return {
             "kl_mean": self.drift.mean,
             "kl_steps": self.drift.steps,  # the steps where the policy acted
+            **own,
             "intr_return_step": at.get("step"),
             "intr_return": value,
             "pretrain_intr_return": pretrain_mean,

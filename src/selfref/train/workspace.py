@@ -48,6 +48,7 @@ from selfref.train.checkpoint import (
     write_checkpoint,
     write_snapshot,
 )
+from selfref.train.forgetting import frozen_retrieval
 from selfref.train.guard import Guard, learned_state
 from selfref.train.hooks import Episode, ForgettingProbes, Hook, MethodSkills, SelfReferenceHook
 from selfref.train.logger import Logger, start_wandb
@@ -146,6 +147,14 @@ class Workspace:
             )
         self.urlb_sampling = OmegaConf.select(cfg, "replay.urlb_sampling", default=False)
         self.sr_cfg = SRConfig.from_dict(OmegaConf.to_container(cfg.sr))  # type: ignore[arg-type]
+        forgetting = bool(cfg.get("forgetting", False))
+        self.own_retrieval = bool(cfg.get("forgetting_own_retrieval", False))
+        if self.own_retrieval and not (forgetting and self.sr_cfg.enabled):
+            raise ConfigError(
+                "forgetting_own_retrieval=true splits the KL of forgetting=true with SR: "
+                f"set forgetting=true and sr=on (here forgetting={str(forgetting).lower()}, "
+                f"sr={'on' if self.sr_cfg.enabled else 'off'})"
+            )
         self.compile = bool(cfg.get("compile", False))  # an older config.yaml has no key
         if self.compile:
             check_compile(self.agent_name)
@@ -299,6 +308,8 @@ class Workspace:
                 self.forgetting,
                 int(self.cfg.get("forgetting_step", 0)),
                 seed_steps,
+                # The snapshot is loaded by now, and finetuning has not added to the memory.
+                frozen_retrieval(self.sr) if self.own_retrieval and self.sr is not None else None,
             )
             hooks.append(self.probes)
         return hooks + self.extra_hooks
