@@ -263,10 +263,53 @@ def render(results: list[Result], normaliser: Path | None, dirs: list[Path]) -> 
     return "\n".join(out)
 
 
+#: The split of the SR KL (`forgetting_own_retrieval`) and what each part compares.
+OWN_PARTS = (("forget/kl", "reported: both actors on the finetuning references"),
+             ("forget/kl_own", "from the pretrained agent with its own retrieval"),
+             ("forget/kl_refs", "the frozen actor: finetuning references vs its own"))  # fmt: skip
+
+
+def own_retrieval_rows(root: Path) -> list[list[str]]:
+    """Per rerun under `root` that recorded `forgetting_own_retrieval` (scripts/rerun.py
+    --measure): each part's mean over the acting episodes up to the 10k probe (5–10: after the
+    4000 seed frames every step of those episodes acts) and over the later ones it has."""
+    rows = []
+    for path in sorted(root.rglob("train.csv")):
+        with path.open(newline="") as f:
+            data = list(csv.DictReader(f))
+        if not data or "forget/kl_own" not in data[0]:
+            continue
+        run = path.parent.relative_to(root).as_posix()
+        last = int(data[-1]["episode"])
+        cells = [run]
+        for column, _ in OWN_PARTS:
+            blocks = []
+            for first, end in ((5, 10), (11, last)):
+                v = [float(r[column]) for r in data
+                     if first <= int(r["episode"]) <= end and r.get(column)]  # fmt: skip
+                blocks.append(f"{np.mean(v):.0f}" if v else "–")
+            cells.append(" / ".join(blocks))
+        rows.append(cells)
+    return rows
+
+
+def render_own(root: Path) -> str:
+    rows = own_retrieval_rows(root)
+    header = ["run", *[f"`{c}`: {what}" for c, what in OWN_PARTS]]
+    return "\n".join([
+        f"The SR KL split (`forgetting_own_retrieval`, reruns under `{root}`): each part's mean "
+        "over episodes 5–10 (up to the 10k probe) / the later episodes rerun.", "",
+        *_table(header, rows), "",
+    ])  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", type=Path, help="the grid's finetuning results (result.json files)")
     parser.add_argument("--normaliser", type=Path, help="scripts/snapshot_normaliser.py's CSV")
+    parser.add_argument("--own-retrieval", type=Path, metavar="ROOT",
+                        help="also the SR KL split of the reruns under ROOT that recorded "
+                             "forgetting_own_retrieval (scripts/rerun.py --measure)")  # fmt: skip
     parser.add_argument("--out", type=Path, help="also write the tables here (markdown) and the "
                         "figure beside it (.png)")  # fmt: skip
     args = parser.parse_args(argv)
@@ -280,6 +323,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"efficiency_diagnostics: {exc}", file=sys.stderr)
         return 2
     text = render(report.results, args.normaliser, report.dirs)
+    if args.own_retrieval is not None:
+        if not args.own_retrieval.is_dir():
+            print(f"efficiency_diagnostics: --own-retrieval {str(args.own_retrieval)!r} is not "
+                  "a directory", file=sys.stderr)  # fmt: skip
+            return 2
+        text += "\n" + render_own(args.own_retrieval)
     print(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

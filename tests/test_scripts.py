@@ -588,6 +588,26 @@ def test_efficiency_diagnostics_tables_from_hand_built_runs(tmp_path, capsys):
     assert (out.parent / "diagnostics.png").stat().st_size > 10_000
 
 
+def test_efficiency_diagnostics_split_the_sr_kl_of_measured_reruns(tmp_path):
+    """--own-retrieval: per rerun that recorded forget/kl_own, each part's mean over episodes
+    5–10 and over the later ones (KL 10·episode, own 1 more, refs 2 less); a run without the
+    columns is skipped."""
+    diagnostics = load_script("efficiency_diagnostics")
+    run = tmp_path / "efficiency_quadruped" / "finetune" / "quadruped_walk" / "seed0"
+    run.mkdir(parents=True)
+    lines = ["frame,step,episode,forget/kl,forget/kl_own,forget/kl_refs"]
+    lines += [f"{e}000,{e}000,{e},,," for e in range(1, 5)]  # the seed frames
+    lines += [f"{e}000,{e}000,{e},{10 * e},{10 * e + 1},{10 * e - 2}" for e in range(5, 13)]
+    (run / "train.csv").write_text("\n".join(lines) + "\n")
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    (plain / "train.csv").write_text("frame,step,episode,forget/kl\n1000,1000,1,5\n")
+    rows = diagnostics.own_retrieval_rows(tmp_path)
+    # Episodes 5–10: mean 75; 11–12: 115.
+    assert rows == [["efficiency_quadruped/finetune/quadruped_walk/seed0",
+                     "75 / 115", "76 / 116", "73 / 113"]]  # fmt: skip
+
+
 def _grid_runs(root: Path) -> dict[str, Any]:
     """The grid's kinds of run as `sweep.Run`s under `root`, keyed by a short name; the SR
     pretraining seed 0 has written its snapshot, seed 1's is not there yet (its run writes it)."""
