@@ -37,10 +37,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from efficiency_verdicts import ARMS, TASKS, _is_arm, _table, normaliser_rows
+from efficiency_verdicts import ARMS, TASKS, _is_arm, _table, checked_report, normaliser_rows
 
-from selfref.errors import ConfigError
-from selfref.report import build_report
 from selfref.report.model import Result, normalised
 
 SEEDS = (0, 1, 2)
@@ -313,14 +311,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="also write the tables here (markdown) and the "
                         "figure beside it (.png)")  # fmt: skip
     args = parser.parse_args(argv)
-    if args.normaliser is not None and not args.normaliser.is_file():
-        print(f"efficiency_diagnostics: --normaliser {str(args.normaliser)!r} is not a file",
-              file=sys.stderr)  # fmt: skip
-        return 2
-    try:
-        report = build_report([args.runs], reps=10, seed=0)  # the results only: no intervals here
-    except (ConfigError, ValueError) as exc:
-        print(f"efficiency_diagnostics: {exc}", file=sys.stderr)
+    # The results only: no intervals are used here, so few bootstrap samples.
+    report = checked_report("efficiency_diagnostics", args.runs, args.normaliser, 10, 0)
+    if report is None:
         return 2
     text = render(report.results, args.normaliser, report.dirs)
     if args.own_retrieval is not None:

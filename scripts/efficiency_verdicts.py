@@ -351,6 +351,21 @@ def render(report: Report, normaliser: Path | None) -> str:
     return "\n".join(out)
 
 
+def checked_report(
+    prog: str, runs: Path, normaliser: Path | None, reps: int, seed: int
+) -> Report | None:
+    """The report of `runs`, or None after a one-line error (a missing --normaliser file, no
+    results, a bad result.json)."""
+    if normaliser is not None and not normaliser.is_file():
+        print(f"{prog}: --normaliser {str(normaliser)!r} is not a file", file=sys.stderr)
+        return None
+    try:
+        return build_report([runs], reps, seed)
+    except (ConfigError, ValueError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", type=Path, help="the grid's finetuning results (result.json files)")
@@ -361,14 +376,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=DEFAULT_REPS)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.normaliser is not None and not args.normaliser.is_file():
-        print(f"efficiency_verdicts: --normaliser {str(args.normaliser)!r} is not a file",
-              file=sys.stderr)  # fmt: skip
+    report = checked_report("efficiency_verdicts", args.runs, args.normaliser, args.reps, args.seed)
+    if report is None:
         return 2
     try:
-        report = build_report([args.runs], args.reps, args.seed)
         text = render(report, args.normaliser)
-    except (ConfigError, ValueError) as exc:
+    except ValueError as exc:
         print(f"efficiency_verdicts: {exc}", file=sys.stderr)
         return 2
     print(text)
