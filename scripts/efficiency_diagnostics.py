@@ -98,19 +98,24 @@ def seed_rows(results: list[Result]) -> list[list[str]]:
             cells.append(f"{seed_effect(grid):.2f}")
         else:
             cells.append("–")
-        pairs = [
-            (normalised(task, r.score), r.forgetting.get("kl_mean"))
-            for (task, _), r in runs.items()
-            if r.forgetting
-        ]
-        pairs = [(s, k) for s, k in pairs if s is not None and isinstance(k, int | float)]
-        if len(pairs) > 2:
-            a = np.array(pairs, dtype=float)
-            cells.append(f"{np.corrcoef(a[:, 0], a[:, 1])[0, 1]:.2f} [{len(pairs)}]")
-        else:
-            cells.append("–")
+        for key in ("kl_mean", "intr_return_norm"):
+            cells.append(_correlation(runs, key))
         rows.append(cells)
     return rows
+
+
+def _correlation(runs: dict[tuple[str, int], Result], key: str) -> str:
+    """Pearson's r of the expert-normalised score with forgetting[key] over the runs [n]."""
+    pairs = [
+        (normalised(task, r.score), r.forgetting.get(key))
+        for (task, _), r in runs.items()
+        if r.forgetting
+    ]
+    pairs = [(s, v) for s, v in pairs if s is not None and isinstance(v, int | float)]
+    if len(pairs) < 3:
+        return "–"
+    a = np.array(pairs, dtype=float)
+    return f"{np.corrcoef(a[:, 0], a[:, 1])[0, 1]:.2f} [{len(pairs)}]"
 
 
 def by_episode(results: list[Result], arm: str) -> list[Episodes]:
@@ -219,10 +224,19 @@ def render(results: list[Result], normaliser: Path | None, dirs: list[Path]) -> 
         "Scores by pretraining seed: the mean expert-normalised score over the four tasks "
         "(runs in brackets); the seed's share of the spread after each task's mean (1/4 in "
         "expectation if a run's score did not depend on its seed); the Pearson correlation of "
-        "normalised score with mean KL over the arm's runs.",
+        "normalised score with the mean KL and with the normalised intrinsic return at 10k over "
+        "the arm's runs.",
         "",
         *_table(
-            ["arm", "seed 0", "seed 1", "seed 2", "seed's share", "corr(score, KL)"],
+            [
+                "arm",
+                "seed 0",
+                "seed 1",
+                "seed 2",
+                "seed's share",
+                "corr(score, KL)",
+                "corr(score, intr. return)",
+            ],
             seed_rows(results),
         ),
         "",

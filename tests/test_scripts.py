@@ -562,6 +562,7 @@ def test_efficiency_diagnostics_tables_from_hand_built_runs(tmp_path, capsys):
     runs = tmp_path / "runs"
     _verdict_arm(runs, "rnd", False, 100_000, lambda s: (0.2, 0.5, 0.8)[s],
                  lambda i: {"kl_mean": 100.0 + i % 3, "intr_return": 600.0 + i,
+                            "intr_return_norm": (600.0 + i) / 900.0,
                             "pretrain_intr_return": 900.0})  # fmt: skip
     rows = ["frame,step,episode,episode_length,train/intr_return,forget/kl"]
     rows += [f"{e * 1000},{e * 1000},{e},1000,{10 * e}," for e in (1, 2, 3, 4)]
@@ -578,13 +579,16 @@ def test_efficiency_diagnostics_tables_from_hand_built_runs(tmp_path, capsys):
     assert diagnostics.main([str(runs), "--normaliser", str(normaliser), "--out", str(out)]) == 0
     text = out.read_text()
     assert capsys.readouterr().out == text + "\n"
-    assert "| RND | 0.200 [4] | 0.500 [4] | 0.800 [4] | 1.00 | 1.00 [12] |" in text
+    # The intrinsic return is 600 + i (i: task-major index), so r = corr(seed, 3·task + seed).
+    i = np.arange(12)
+    r = np.corrcoef(i % 3, i)[0, 1]
+    assert f"| RND | 0.200 [4] | 0.500 [4] | 0.800 [4] | 1.00 | 1.00 [12] | {r:.2f} [12] |" in text
     kl, intr, refs = [line for line in text.splitlines() if line.startswith("| RND |")][1:4]
     assert kl == "| RND | – | 100 ± 0 [12] | 300 ± 0 [12] | – | – |"
     assert intr == "| RND | 25 ± 0 [12] | 500 ± 0 [12] | 700 ± 0 [12] | – | – |"
     se = np.std(np.arange(12.0), ddof=1) / math.sqrt(12)  # intr_return 600 … 611
     assert refs == f"| RND | 606 ± {se:.0f} [12] | 51 ± 1 [3] | 900 ± 0 [3] |"
-    assert "| RND + SR | – | – | – | – | – |" in text  # no runs
+    assert "| RND + SR | – | – | – | – | – | – |" in text  # no runs
     assert (out.parent / "diagnostics.png").stat().st_size > 10_000
 
 
