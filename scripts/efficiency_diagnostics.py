@@ -60,15 +60,18 @@ def episodes(run_dir: Path) -> Episodes | None:
     path = run_dir / "train.csv"
     if not path.is_file():
         return None
-    kl: list[float] = []
-    intr: list[float] = []
     with path.open(newline="") as f:
-        for row in csv.DictReader(f):
-            kl.append(float(row["forget/kl"]) if row.get("forget/kl") else math.nan)
-            intr.append(
-                float(row["train/intr_return"]) if row.get("train/intr_return") else math.nan
-            )
-    return Episodes(np.array(kl), np.array(intr))
+        data = list(csv.DictReader(f))
+    # Placed by the episode column, not the row's position: a missing row leaves a NaN gap.
+    numbers = [int(row["episode"]) for row in data]
+    if len(set(numbers)) != len(numbers) or min(numbers, default=1) < 1:
+        raise ValueError(f"{path}: an episode number repeats or is below 1")
+    kl = np.full(max(numbers, default=0), math.nan)
+    intr = kl.copy()
+    for e, row in zip(numbers, data, strict=True):
+        kl[e - 1] = float(row["forget/kl"]) if row.get("forget/kl") else math.nan
+        intr[e - 1] = float(row["train/intr_return"]) if row.get("train/intr_return") else math.nan
+    return Episodes(kl, intr)
 
 
 def arm_results(results: list[Result], arm: str) -> dict[tuple[str, int], Result]:
@@ -118,6 +121,55 @@ def _correlation(runs: dict[tuple[str, int], Result], key: str) -> str:
     return f"{np.corrcoef(a[:, 0], a[:, 1])[0, 1]:.2f} [{len(pairs)}]"
 
 
+#: The policy-change claims and the direction the paper claims for SR (−1: lower).
+CLAIMS = (("2a", "kl_mean", -1.0), ("2a′", "kl_mean_to_probe", -1.0),
+          ("2b", "intr_return_norm", 1.0), ("2b′", "intr_return_norm_snapshot", 1.0))  # fmt: skip
+
+
+def seed_means(values: dict[tuple[str, int], float]) -> list[float]:
+    """Each pretraining seed's mean over the four tasks (seeds with every task only)."""
+    return [float(np.mean([values[t, s] for t in TASKS])) for s in SEEDS
+            if all((t, s) in values for t in TASKS)]  # fmt: skip
+
+
+def _claim_values(
+    results: list[Result], normaliser: Path | None, arm: str, key: str
+) -> dict[tuple[str, int], float]:
+    """(task, seed) → the arm's measure: from the normaliser CSV for 2b′, else result.json."""
+    if key == "intr_return_norm_snapshot":
+        rows = normaliser_rows(normaliser, arm) if normaliser is not None else []
+        return {(row["task"], int(row["seed"])): float(row[key]) for row in rows}
+    return {
+        k: float(r.forgetting[key])
+        for k, r in arm_results(results, arm).items()
+        if r.forgetting and isinstance(r.forgetting.get(key), int | float)
+    }
+
+
+def seed_level_rows(results: list[Result], normaliser: Path | None) -> list[list[str]]:
+    """The 2-SE test of claims 2a–2b′ with one draw per pretraining seed (its four tasks'
+    mean) instead of one per run: post hoc, since the seed decides most of a run's spread."""
+    rows = []
+    for claim, key, sign in CLAIMS:
+        per_arm = []
+        for arm in ("RND", "RND + SR"):
+            values = _claim_values(results, normaliser, arm, key)
+            per_arm.append(seed_means(values))
+        (a, b) = per_arm
+        if len(a) < 2 or len(b) < 2:
+            rows.append([claim, "–", "–", "–", "–"])
+            continue
+        se = [float(np.std(x, ddof=1)) / math.sqrt(len(x)) for x in (a, b)]
+        claimed = sign * (np.mean(b) - np.mean(a))
+        threshold = 2.0 * math.sqrt(se[0] ** 2 + se[1] ** 2)
+        side = "beyond, as the paper" if claimed > threshold else (
+            "beyond, against the paper" if claimed < -threshold else "within")  # fmt: skip
+        rows.append([claim, f"{np.mean(a):.4g} ± {se[0]:.2g} [{len(a)}]",
+                     f"{np.mean(b):.4g} ± {se[1]:.2g} [{len(b)}]",
+                     f"{claimed:.3g}; 2·SE = {threshold:.3g}", side])  # fmt: skip
+    return rows
+
+
 def by_episode(results: list[Result], arm: str) -> list[Episodes]:
     found = [episodes(r.path.parent) for r in arm_results(results, arm).values()]
     return [e for e in found if e is not None]
@@ -161,9 +213,11 @@ def normaliser_values(path: Path | None, results: list[Result], arm: str) -> tup
         for r in arm_results(results, arm).values()
         if r.forgetting and isinstance(r.forgetting.get("pretrain_intr_return"), int | float)
     }
-    snapshot = {
-        int(row["seed"]): float(row["snapshot_intr_return"]) for row in _normaliser(path, arm)
-    }
+    snapshot: dict[int, float] = {}
+    for row in _normaliser(path, arm):
+        seed, value = int(row["seed"]), float(row["snapshot_intr_return"])
+        if snapshot.setdefault(seed, value) != value:
+            raise ValueError(f"{path}: {arm} seed {seed}'s rows give two snapshot returns")
     return _mean_se(list(snapshot.values())), _mean_se(list(pretrain.values()))
 
 
@@ -238,6 +292,19 @@ def render(results: list[Result], normaliser: Path | None, dirs: list[Path]) -> 
                 "corr(score, intr. return)",
             ],
             seed_rows(results),
+        ),
+        "",
+    ]
+    out += [
+        "Post hoc, the 2-SE test of claims 2a–2b′ with each pretraining seed's mean over its "
+        "four tasks as one draw (3 per arm) instead of each run: the verdicts (verdicts.md) "
+        "use the 12 runs, as fixed before the results; this asks whether they survive the "
+        "seeds' weight. The difference is in the paper's direction (SR's KL lower, its return "
+        "higher): negative is against it.",
+        "",
+        *_table(
+            ["claim", "RND", "RND + SR", "difference; threshold", "beyond 2·SE?"],
+            seed_level_rows(results, normaliser),
         ),
         "",
     ]
@@ -329,13 +396,20 @@ def main(argv: list[str] | None = None) -> int:
     report = checked_report("efficiency_diagnostics", args.runs, args.normaliser, 10, 0)
     if report is None:
         return 2
-    text = render(report.results, args.normaliser, report.dirs)
-    if args.own_retrieval is not None:
-        if not args.own_retrieval.is_dir():
-            print(f"efficiency_diagnostics: --own-retrieval {str(args.own_retrieval)!r} is not "
-                  "a directory", file=sys.stderr)  # fmt: skip
-            return 2
-        text += "\n" + render_own(args.own_retrieval)
+    if args.own_retrieval is not None and not args.own_retrieval.is_dir():
+        print(f"efficiency_diagnostics: --own-retrieval {str(args.own_retrieval)!r} is not "
+              "a directory", file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        text = render(report.results, args.normaliser, report.dirs)
+        if args.own_retrieval is not None:
+            text += "\n" + render_own(args.own_retrieval)
+    except KeyError as exc:
+        print(f"efficiency_diagnostics: a CSV has no column {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # a malformed cell, a repeated episode
+        print(f"efficiency_diagnostics: {exc!s}".splitlines()[0], file=sys.stderr)
+        return 2
     print(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

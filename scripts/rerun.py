@@ -53,6 +53,8 @@ PLACES = ("root_dir", "run_dir", "pretrain_dir", "stop_at_frame")
 #: Settings that only measure (`--measure`), with the train.csv columns they add: a rerun with
 #: one must still match, those columns aside (each is tested to leave the run unchanged).
 MEASURES = {"forgetting_own_retrieval": ("forget/kl_own", "forget/kl_refs")}
+#: What a run must have for each measure (checked before anything runs).
+NEEDS = {"forgetting_own_retrieval": {"phase": "finetune", "forgetting": True, "sr.enabled": True}}
 
 
 def flatten(node: object, prefix: str = "") -> dict[str, object]:
@@ -193,6 +195,14 @@ def main(argv: list[str]) -> None:
                     "writes: name the whole grid, or put the snapshot there"
                 )
             todo.append(("for its snapshot", producer))
+        if measures:  # a run the measure does not fit fails at once, not after its pretraining
+            planned = planned_settings(run)
+            for key in measures:
+                for need, value in NEEDS[key].items():
+                    have = planned.get(need)
+                    if have != value:
+                        sys.exit(f"rerun: error: --measure {key}: {rel} has {need}={have!r}, "
+                                 f"the measure needs {need}={value}")  # fmt: skip
         extra = [*args.measure]
         if args.frames is not None:  # the named run itself, stopped at that frame
             extra.append(f"stop_at_frame={args.frames}")

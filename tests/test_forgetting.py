@@ -100,10 +100,61 @@ def test_policy_drift_splits_the_kl_by_whose_references_the_frozen_actor_reads()
     assert drift.mean == pytest.approx(np.mean(sums["kl"]), rel=1e-5)
     assert drift.part_mean("own") == pytest.approx(np.mean(sums["own"]), rel=1e-5)
     assert drift.part_mean("refs") == pytest.approx(np.mean(sums["refs"]), rel=1e-5)
-    # The sums travel with a checkpoint.
-    again = PolicyDrift(actor)
+    # The sums travel with a checkpoint, mid-episode too.
+    obs, r, r_own = (torch.full(shape, 0.1) for shape in ((1, 3), (1, 5, 3), (1, 5, 3)))
+    drift.step(actor, obs, None, r, std, r_own + 1.0)
+    again = PolicyDrift(_ReadsRefs(0.5))  # a resumed run rebuilds it from the snapshot
     again.load_state_dict(drift.state_dict())
+    for d in (drift, again):
+        d.step(actor, obs, None, r, std, r_own)
+    assert again.end_episode() == drift.end_episode()
     assert again.part_mean("refs") == drift.part_mean("refs") and again.mean == drift.mean
+
+
+def test_policy_drift_loads_a_checkpoint_from_before_the_split():
+    drift = PolicyDrift(_ReadsRefs(0.5))
+    drift.load_state_dict({"total": 3.0, "steps": 2, "episode_total": 1.0, "episode_steps": 1})
+    assert drift.mean == 1.5 and drift.part_mean("own") is None
+    assert drift.end_episode() == {"kl": 1.0}
+
+
+def test_frozen_retrieval_keeps_the_snapshots_memory_and_query_policy():
+    """The pretrained agent's own retrieval is taken at the snapshot and stays there while the
+    live memory grows and the live query policy learns; in `nn` mode its references are the
+    trajectories of its own best cosine matches (brute force), never the new episode's."""
+    from selfref.schema import SRConfig
+    from selfref.sr.module import SelfReference
+    from selfref.train.forgetting import frozen_retrieval, own_references
+
+    cpu = torch.device("cpu")
+    rng = np.random.default_rng(3)
+    old = [rng.standard_normal((6, 3)).astype(np.float32) for _ in range(3)]
+    obs = np.array([1.0, 2.0, 3.0], np.float32)
+    for mode in ("query", "nn"):
+        cfg = SRConfig(enabled=True, mode=mode, k=2, D=2, window=40, backend="torch")
+        sr = SelfReference(cfg, 3, 0, cpu, archive=60)
+        for episode in old:
+            sr.memory.add_episode(episode)
+        own = frozen_retrieval(sr)
+        query = {k: v.clone() for k, v in sr.query.policy.state_dict().items()} if sr.query else {}
+        # Finetuning: an episode of exact matches of obs, and a query policy step.
+        sr.memory.add_episode(np.stack([obs * (1 + i) for i in range(6)]))
+        if sr.query is not None:
+            with torch.no_grad():
+                for p in sr.query.policy.parameters():
+                    p.add_(1.0)
+        assert (own.memory.total, sr.memory.total) == (18, 24)
+        if own.query is not None:
+            for k, v in own.query.policy.state_dict().items():
+                assert torch.equal(v, query[k]), k
+        refs = own_references(own, obs, None)[0].numpy()  # (k·D, obs)
+        seen = np.concatenate(old)
+        assert all(any(np.array_equal(r, x) for x in seen) for r in refs)  # the old states only
+        if mode == "nn":
+            cos = seen @ obs / (np.linalg.norm(seen, axis=1) * np.linalg.norm(obs))
+            assert any(np.array_equal(r, seen[int(np.argmax(cos))]) for r in refs)
+            live = sr.act_inputs(sr.retrieve(obs, None, store=False)[0], False)[0].numpy()
+            assert any(np.allclose(r / np.linalg.norm(r), obs / np.linalg.norm(obs)) for r in live)
 
 
 def test_intrinsic_return_sums_the_reward_over_the_episode():
@@ -199,6 +250,14 @@ def test_own_retrieval_splits_the_sr_kl_without_changing_the_run(tmp_path):
                                    "forgetting=true", "forgetting_own_retrieval=true"])  # fmt: skip
     with pytest.raises(ConfigError, match=r"forgetting_own_retrieval=true .* sr=off\)$"):
         Workspace(bad, bad.run_dir)
+
+
+def test_own_retrieval_needs_a_searched_retrieval(tmp_path):
+    over = ["agent=rnd", f"root_dir={tmp_path}", *FIN, "forgetting=true", "sr=on", "sr.mode=random",
+            "forgetting_own_retrieval=true"]  # fmt: skip
+    cfg = compose_cfg("finetune", over)
+    with pytest.raises(ConfigError, match=r"sr\.mode=random: .* sr\.mode=query or nn"):
+        Workspace(cfg, cfg.run_dir)
 
 
 def test_forgetting_needs_a_pretrained_policy(tmp_path):

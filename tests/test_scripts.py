@@ -187,6 +187,15 @@ def test_a_rerun_with_a_measuring_setting_is_compared_without_it(tmp_path, capsy
     assert found == "train.csv row 1: columns ['train/new'] in only one"
     with pytest.raises(SystemExit, match=r"--measure 'stddev=1': one of forgetting_own_retrieval"):
         rerun.main(["g", str(committed), "x", "--root", str(tmp_path), "--measure", "stddev=1"])
+    # A named run the measure does not fit is refused before anything runs (here: no SR).
+    plain = "finetune/quadruped_walk/rnd/pt100000/seed0"
+    (tmp_path / "runs" / plain).mkdir(parents=True)
+    root = tmp_path / "rerun"
+    args = ["efficiency_quadruped", str(tmp_path / "runs"), plain, "--root", str(root),
+            "--measure", "forgetting_own_retrieval=true"]  # fmt: skip
+    with pytest.raises(SystemExit, match=rf"{plain} has sr\.enabled=False, the measure needs"):
+        rerun.main(args)
+    assert not root.exists()
 
 
 def test_a_prefix_rerun_is_compared_up_to_its_frame_only(tmp_path):
@@ -590,6 +599,35 @@ def test_efficiency_diagnostics_tables_from_hand_built_runs(tmp_path, capsys):
     assert refs == f"| RND | 606 ± {se:.0f} [12] | 51 ± 1 [3] | 900 ± 0 [3] |"
     assert "| RND + SR | – | – | – | – | – | – |" in text  # no runs
     assert (out.parent / "diagnostics.png").stat().st_size > 10_000
+
+
+def test_efficiency_diagnostics_seed_level_test_takes_one_draw_per_seed(monkeypatch):
+    """RND's KL 100/110/120 by seed on every task: seed means 110 ± 10/√3; RND + SR's
+    0.25 above 90/100/110 on one task only: 100.25 ± 10/√3, a difference of 9.75 against
+    2·√(2·100/3) = 16.3 (within); at 50/60/70 it is 49.75 (beyond, as the paper claims: lower)."""
+    diagnostics = load_script("efficiency_diagnostics")
+    tasks = diagnostics.TASKS
+    sr_base = {"value": 90.0}
+
+    def values(results, normaliser, arm, key):
+        if key != "kl_mean":
+            return {}
+        if arm == "RND":
+            return {(t, s): 100.0 + 10 * s for t in tasks for s in range(3)}
+        return {(t, s): sr_base["value"] + 10 * s + (1.0 if t == tasks[0] else 0.0)
+                for t in tasks for s in range(3)}  # fmt: skip
+
+    monkeypatch.setattr(diagnostics, "_claim_values", values)
+    se = 10 / math.sqrt(3)
+    rows = {r[0]: r for r in diagnostics.seed_level_rows([], None)}
+    assert rows["2a"][1:] == [f"110 ± {se:.2g} [3]", f"100.2 ± {se:.2g} [3]",
+                              f"9.75; 2·SE = {2 * math.sqrt(2) * se:.3g}", "within"]  # fmt: skip
+    assert rows["2b"] == ["2b", "–", "–", "–", "–"]  # no values
+    sr_base["value"] = 50.0
+    rows = {r[0]: r for r in diagnostics.seed_level_rows([], None)}
+    assert rows["2a"][3].startswith("49.8; ") and rows["2a"][4] == "beyond, as the paper"
+    # A seed missing a task is left out of the seed means.
+    assert diagnostics.seed_means({(t, 0): 1.0 for t in tasks} | {(tasks[0], 1): 5.0}) == [1.0]
 
 
 def test_efficiency_diagnostics_split_the_sr_kl_of_measured_reruns(tmp_path):

@@ -182,6 +182,11 @@ class PolicyDrift:
             self.own_steps, self.episode_own_steps = int(own["steps"]), int(own["episode_steps"])
 
 
+#: SR modes whose retrieval `forgetting_own_retrieval` can repeat for the pretrained agent: a
+#: search with the learned query or the state (`random` draws keys, `noise` has none).
+OWN_RETRIEVAL_MODES = ("query", "nn")
+
+
 def frozen_retrieval(sr: SelfReference) -> SelfReference:
     """The pretrained agent's own retrieval for `PolicyDrift`'s `own` parts: a second
     Self-Reference holding the snapshot's query policy and memory, which nothing updates (call
@@ -196,7 +201,10 @@ def frozen_retrieval(sr: SelfReference) -> SelfReference:
 
 def own_references(own: SelfReference, obs: np.ndarray, skill: np.ndarray | None) -> Tensor:
     """What the pretrained agent would attend to at `obs`: its query policy's sampled query (as
-    finetuning queries) searched in its own memory; nothing is stored or recorded."""
+    finetuning queries) searched in its own memory; nothing is stored or recorded. The sample's
+    noise is drawn apart from the live query's, so `kl_refs` (and `kl_own`) include what two
+    independent draws of one query policy would differ by: an upper bound on the references'
+    own effect."""
     ids, _ = own.retrieve(obs, skill, explore=True, store=False, record=False)
     return own.act_inputs(ids, evaluating=False)
 

@@ -48,7 +48,7 @@ from selfref.train.checkpoint import (
     write_checkpoint,
     write_snapshot,
 )
-from selfref.train.forgetting import frozen_retrieval
+from selfref.train.forgetting import OWN_RETRIEVAL_MODES, frozen_retrieval
 from selfref.train.guard import Guard, learned_state
 from selfref.train.hooks import Episode, ForgettingProbes, Hook, MethodSkills, SelfReferenceHook
 from selfref.train.logger import Logger, start_wandb
@@ -154,6 +154,12 @@ class Workspace:
                 "forgetting_own_retrieval=true splits the KL of forgetting=true with SR: "
                 f"set forgetting=true and sr=on (here forgetting={str(forgetting).lower()}, "
                 f"sr={'on' if self.sr_cfg.enabled else 'off'})"
+            )
+        if self.own_retrieval and self.sr_cfg.mode not in OWN_RETRIEVAL_MODES:
+            raise ConfigError(
+                f"forgetting_own_retrieval=true with sr.mode={self.sr_cfg.mode}: the split needs "
+                f"a searched retrieval, sr.mode={' or '.join(OWN_RETRIEVAL_MODES)} (random keys "
+                "and noise vectors have no retrieval of the pretrained agent's own)"
             )
         self.compile = bool(cfg.get("compile", False))  # an older config.yaml has no key
         if self.compile:
