@@ -37,7 +37,19 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from efficiency_verdicts import ARMS, TASKS, _is_arm, _table, checked_report, normaliser_rows
+from efficiency_verdicts import (
+    ARMS,
+    INCONCLUSIVE,
+    NOT_REPRODUCED,
+    REPRODUCED,
+    TASKS,
+    _is_arm,
+    _table,
+    checked_report,
+    mean_se,
+    normaliser_rows,
+    verdict_difference,
+)
 
 from selfref.report.model import Result, normalised
 
@@ -126,6 +138,11 @@ CLAIMS = (("2a", "kl_mean", -1.0), ("2a′", "kl_mean_to_probe", -1.0),
           ("2b", "intr_return_norm", 1.0), ("2b′", "intr_return_norm_snapshot", 1.0))  # fmt: skip
 
 
+#: The verdicts' words as this table says them (a difference beyond or within 2·SE).
+SIDES = {REPRODUCED: "beyond, as the paper", NOT_REPRODUCED: "beyond, against the paper",
+         INCONCLUSIVE: "within"}  # fmt: skip
+
+
 def seed_means(values: dict[tuple[str, int], float]) -> list[float]:
     """Each pretraining seed's mean over the four tasks (seeds with every task only)."""
     return [float(np.mean([values[t, s] for t in TASKS])) for s in SEEDS
@@ -159,14 +176,14 @@ def seed_level_rows(results: list[Result], normaliser: Path | None) -> list[list
         if len(a) < 2 or len(b) < 2:
             rows.append([claim, "–", "–", "–", "–"])
             continue
-        se = [float(np.std(x, ddof=1)) / math.sqrt(len(x)) for x in (a, b)]
-        claimed = sign * (np.mean(b) - np.mean(a))
-        threshold = 2.0 * math.sqrt(se[0] ** 2 + se[1] ** 2)
-        side = "beyond, as the paper" if claimed > threshold else (
-            "beyond, against the paper" if claimed < -threshold else "within")  # fmt: skip
-        rows.append([claim, f"{np.mean(a):.4g} ± {se[0]:.2g} [{len(a)}]",
-                     f"{np.mean(b):.4g} ± {se[1]:.2g} [{len(b)}]",
-                     f"{claimed:.3g}; 2·SE = {threshold:.3g}", side])  # fmt: skip
+        # One draw per seed: the verdicts' own 2-SE test, over 3 "runs" an arm.
+        ma, mb = (mean_se({("seed", i): v for i, v in enumerate(x)}) for x in (a, b))
+        assert ma is not None and mb is not None
+        claimed = sign * (mb.mean - ma.mean)
+        threshold, verdict = verdict_difference(claimed, ma, mb)
+        rows.append([claim, f"{ma.mean:.4g} ± {ma.se:.2g} [{len(a)}]",
+                     f"{mb.mean:.4g} ± {mb.se:.2g} [{len(b)}]",
+                     f"{claimed:.3g}; 2·SE = {threshold:.3g}", SIDES[verdict]])  # fmt: skip
     return rows
 
 
@@ -183,10 +200,7 @@ def _phase_mean(runs: list[Episodes], column: str, first: int, last: int) -> str
         block = block[~np.isnan(block)]
         if block.size:
             values.append(float(block.mean()))
-    if not values:
-        return "–"
-    se = np.std(values, ddof=1) / math.sqrt(len(values)) if len(values) > 1 else math.nan
-    return f"{np.mean(values):.0f} ± {se:.0f} [{len(values)}]"
+    return _mean_se(values)
 
 
 def probe_intr(results: list[Result], arm: str) -> str:

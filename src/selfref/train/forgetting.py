@@ -102,10 +102,6 @@ class PolicyDrift:
         self.steps = self.episode_steps = 0
         self.own_steps = self.episode_own_steps = 0
 
-    @property
-    def total(self) -> float:
-        return self.totals["kl"]
-
     def step(
         self,
         actor: Actor,
